@@ -1,0 +1,1 @@
+ros2_ws/colcon_defaults.yaml

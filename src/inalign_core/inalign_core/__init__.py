@@ -1,0 +1,1 @@
+"""inalign_core: ROS-free numerics for IMU alignment and strapdown navigation."""

@@ -1,0 +1,1 @@
+"""inalign_nodes: ROS 2 nodes and the inalign command."""
