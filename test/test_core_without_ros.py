@@ -36,13 +36,28 @@ print("imported", len(list(pkgutil.iter_modules(inalign_core.__path__))), "modul
 def test_core_installs_with_pip_and_imports_without_ros(tmp_path: Path) -> None:
     target = tmp_path / "site"
     subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-         "--disable-pip-version-check", "--target", str(target), str(CORE)],
-        check=True, capture_output=True, cwd=tmp_path,
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--quiet",
+            "--no-deps",
+            "--no-build-isolation",
+            "--disable-pip-version-check",
+            "--target",
+            str(target),
+            str(CORE),
+        ],
+        check=True,
+        capture_output=True,
+        cwd=tmp_path,
     )
     result = subprocess.run(
         [sys.executable, "-c", PROBE, str(target)],
-        capture_output=True, text=True, cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
         env={"PYTHONPATH": str(target), "PATH": "/usr/bin:/bin"},
     )
     assert result.returncode == 0, result.stderr
