@@ -43,7 +43,7 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 	@touch $@
 
 lint: setup
-	@$(ACTIVATE) && cd $(ROOT) && ruff check src test && ruff format --check --quiet src test
+	@$(ACTIVATE) && cd $(ROOT) && ruff check src test conftest.py && ruff format --check --quiet src test conftest.py
 
 typecheck: setup
 	@$(ACTIVATE) && cd $(ROOT) && mypy --no-error-summary src/inalign_core/inalign_core \

@@ -23,7 +23,6 @@ setup(
     description="MicroStrain 3DM-GX2 protocol, serial device, emulator and ROS 2 node",
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [
-        ],
+        "console_scripts": [],
     },
 )

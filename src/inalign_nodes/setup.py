@@ -24,7 +24,6 @@ setup(
     description="ROS 2 nodes and the inalign command of inalign",
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [
-        ],
+        "console_scripts": [],
     },
 )
