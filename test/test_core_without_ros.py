@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,8 @@ print("imported", len(list(pkgutil.iter_modules(inalign_core.__path__))), "modul
 
 def test_core_installs_with_pip_and_imports_without_ros(tmp_path: Path) -> None:
     target = tmp_path / "site"
+    source = tmp_path / "inalign_core"  # a copy, so that the build leaves the tree clean
+    shutil.copytree(CORE, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "test"))
     subprocess.run(
         [
             sys.executable,
@@ -47,7 +50,7 @@ def test_core_installs_with_pip_and_imports_without_ros(tmp_path: Path) -> None:
             "--disable-pip-version-check",
             "--target",
             str(target),
-            str(CORE),
+            str(source),
         ],
         check=True,
         capture_output=True,
