@@ -1,0 +1,784 @@
+"""Aligner: waits for rest, coarse-aligns on its first seconds, then fine-aligns with the EKF.
+
+The Aligner is fed IMU samples in stamp order (one at a time or in blocks: the result is
+the same for any chunking) and goes through the states
+
+    waiting_for_rest -> coarse -> fine -> aligned | failed
+
+* **waiting_for_rest**: the GLRT detector (:mod:`inalign_core.static_detector`) watches the
+  newest window of samples; the first quiet window starts the static window.
+* **coarse**: leveling and tilt-compensated magnetic heading (:mod:`inalign_core.coarse`)
+  from the mean of the first ``coarse_s`` seconds of rest.
+* **fine** (modes ``paper`` and ``full``): the :class:`~inalign_core.navigation.Navigator`
+  starts from the coarse attitude at the beginning of the window, with zero biases and the
+  noise model's turn-on uncertainty, and runs over every sample of the window with the
+  stationary aiding of the mode: ``paper`` = zero velocity + position hold (as the paper),
+  ``full`` = those plus zero angular rate and magnetometer heading.
+* The window ends when motion is detected (non-quiet windows for longer than
+  ``motion_gap_s``; the last ``W`` samples before it, which may already hold the start of
+  the motion, are left out) or when it reaches ``max_static_s``. A window shorter than
+  ``min_static_s`` fails. In mode ``coarse`` the attitude is the coarse alignment over the
+  whole window and the biases are zero with their prior covariances (the paper's baseline).
+
+Samples with NaN/Inf, out of the sensor's range, or whose stamp does not increase are
+counted and never used; a gap in the stamps inside the static window ends it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+import numpy.typing as npt
+
+from inalign_core import coarse, earth
+from inalign_core import error_model as em
+from inalign_core.imu import Calibration, NoiseModel
+from inalign_core.navigation import NavConfig, Navigator, NavInitialState
+from inalign_core.rotation import (
+    euler_to_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_to_euler,
+    quat_to_rotvec,
+)
+from inalign_core.static_detector import GlrtConfig, StreamingStaticDetector
+from inalign_core.types import FloatArray
+
+BoolArray = npt.NDArray[np.bool_]
+
+MODES = ("coarse", "paper", "full")
+
+# Readings beyond these are not a unit at rest nor a working sensor (the GX2's ranges are
+# ±5 g / ±300 deg/s; 10 g and 30 rad/s leave room for other units).
+MAX_ACCEL_M_S2 = 100.0
+MAX_GYRO_RAD_S = 30.0
+# A specific force this far from gravity at rest means wrong units or a broken sensor.
+GRAVITY_TOLERANCE = 0.2
+# An uncalibrated accelerometer's scale error changes |f| at rest by this fraction of g
+# without any motion; the static detector tolerates it (with the bias σ) in the norm test.
+SCALE_TOLERANCE = 0.005
+# Rate estimation uses this many first stamp steps.
+_RATE_SAMPLES = 21
+
+
+class AlignmentState(StrEnum):
+    """What the Aligner is doing (diagnostics use the values)."""
+
+    WAITING = "waiting_for_rest"
+    COARSE = "coarse"
+    FINE = "fine"
+    ALIGNED = "aligned"
+    FAILED = "failed"
+
+
+class AlignerError(ValueError):
+    """An invalid Aligner configuration."""
+
+
+@dataclass(frozen=True)
+class AlignerConfig:
+    """Aligner settings (the alignment node's parameters, SI units).
+
+    Attributes
+    ----------
+    mode : "coarse", "paper" or "full" (see the module docstring)
+    min_static_s : shortest static window that gives a result, s
+    max_static_s : alignment ends when the static window is this long, s
+    coarse_s : the coarse alignment averages this many seconds of rest, s
+    lat_rad, lon_rad, h_m : where the unit stands (gravity, Earth rate), rad, rad, m
+    declination_rad : magnetic declination, east positive (0: "north" is magnetic north)
+    use_mag : use the magnetometer for heading (False: yaw is unknown, 0 with σ = 180°)
+    detector_window_s, detector_false_alarm, detector_margin, detector_bias_sigmas : the
+        GLRT detector (see :meth:`GlrtConfig.from_noise_model`)
+    motion_gap_s : non-quiet windows shorter than this inside a rest are bridged, s
+    max_gap_s : a stamp step longer than this is a gap in the data, s
+    filter_rate_hz : EKF rate, Hz
+    zupt_sigma_m_s, position_hold_sigma_m, mag_sigma_rad, mag_rate_hz : the aiding
+    mag_heading_bias_sigma_rad : how far the magnetic reference itself may be off (residual
+        hard/soft iron, local disturbance): the heading can never be better, rad
+    """
+
+    mode: str = "full"
+    min_static_s: float = 10.0
+    max_static_s: float = 60.0
+    coarse_s: float = 5.0
+    lat_rad: float = math.radians(45.0)
+    lon_rad: float = 0.0
+    h_m: float = 0.0
+    declination_rad: float = 0.0
+    use_mag: bool = True
+    detector_window_s: float = 0.2
+    detector_false_alarm: float = 1e-3
+    detector_margin: float = 1.0
+    detector_bias_sigmas: float = 2.0
+    motion_gap_s: float = 0.25
+    max_gap_s: float = 0.2
+    filter_rate_hz: float = 100.0
+    zupt_sigma_m_s: float = 0.01
+    position_hold_sigma_m: float = 0.01
+    mag_sigma_rad: float = math.radians(3.0)
+    mag_rate_hz: float = 1.0
+    mag_heading_bias_sigma_rad: float = math.radians(2.0)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise AlignerError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        positive = (
+            "min_static_s",
+            "max_static_s",
+            "coarse_s",
+            "detector_window_s",
+            "detector_false_alarm",
+            "detector_margin",
+            "max_gap_s",
+            "filter_rate_hz",
+            "zupt_sigma_m_s",
+            "position_hold_sigma_m",
+            "mag_sigma_rad",
+            "mag_rate_hz",
+            "mag_heading_bias_sigma_rad",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise AlignerError(f"{name} must be positive, got {value!r}")
+        if not self.coarse_s <= self.min_static_s <= self.max_static_s:
+            raise AlignerError(
+                "need coarse_s <= min_static_s <= max_static_s, got "
+                f"{self.coarse_s}, {self.min_static_s}, {self.max_static_s}"
+            )
+        if not -math.pi / 2 < self.lat_rad < math.pi / 2:
+            raise AlignerError(f"latitude must be inside (-90°, 90°), got {self.lat_rad} rad")
+        if not (math.isfinite(self.motion_gap_s) and self.motion_gap_s >= 0.0):
+            raise AlignerError(f"motion_gap_s must be >= 0, got {self.motion_gap_s!r}")
+
+    def nav_config(self) -> NavConfig:
+        """The Navigator settings of the fine alignment in this mode."""
+        full = self.mode == "full"
+        return NavConfig(
+            filter_rate_hz=self.filter_rate_hz,
+            zupt_when_static=True,
+            zaru_when_static=full,
+            position_hold_when_static=True,
+            mag_heading=full and self.use_mag,
+            mag_rate_hz=self.mag_rate_hz,
+            declination_rad=self.declination_rad,
+            zupt_sigma_m_s=self.zupt_sigma_m_s,
+            position_hold_sigma_m=self.position_hold_sigma_m,
+            mag_sigma_rad=self.mag_sigma_rad,
+            max_gap_s=self.max_gap_s,
+        )
+
+
+@dataclass
+class SampleCounts:
+    """Samples the Aligner was given and what it did with them."""
+
+    received: int = 0
+    non_finite: int = 0
+    out_of_range: int = 0
+    non_monotonic: int = 0
+    gaps: int = 0
+    in_window: int = 0
+    mag_in_window: int = 0
+
+    @property
+    def rejected(self) -> int:
+        return self.non_finite + self.out_of_range + self.non_monotonic
+
+
+@dataclass(frozen=True, eq=False)
+class AlignmentResult:
+    """The outcome of an alignment.
+
+    When ``status`` is "failed", ``reason`` says why and the attitude and bias fields are
+    None: a failed alignment never yields numbers.
+
+    Attributes
+    ----------
+    status : "aligned" or "failed"
+    reason : why the window ended (or failed), one line
+    mode : "coarse", "paper" or "full"
+    bad_input : True when the failure is the data's fault (wrong units, no magnetometer):
+        replay then exits with status 1 rather than 2
+    window_start_s, window_end_s : the static window (stamps), s; the result holds at its end
+    q_enu_flu : (4,) attitude of the IMU frame in ENU at the window end, scalar first
+    attitude_cov_rad2 : (3, 3) covariance of the phi angle about the E, N, U axes
+    coarse_q_enu_flu : (4,) the coarse alignment's attitude
+    gyro_bias_rad_s, gyro_bias_cov : (3,), (3, 3) gyro bias (FLU) and its covariance
+    accel_bias_m_s2, accel_bias_cov : (3,), (3, 3) accelerometer bias and covariance
+    samples : IMU samples in the window
+    rate_hz : the IMU rate estimated from the stamps
+    lat_rad, lon_rad, h_m : where the alignment happened
+    declination_rad : the declination used (for the compass heading in reports)
+    """
+
+    status: str
+    reason: str
+    mode: str
+    bad_input: bool = False
+    window_start_s: float | None = None
+    window_end_s: float | None = None
+    q_enu_flu: FloatArray | None = None
+    attitude_cov_rad2: FloatArray | None = None
+    coarse_q_enu_flu: FloatArray | None = None
+    gyro_bias_rad_s: FloatArray | None = None
+    gyro_bias_cov: FloatArray | None = None
+    accel_bias_m_s2: FloatArray | None = None
+    accel_bias_cov: FloatArray | None = None
+    samples: int = 0
+    rate_hz: float = 0.0
+    lat_rad: float = 0.0
+    lon_rad: float = 0.0
+    h_m: float = 0.0
+    declination_rad: float = 0.0
+
+    @property
+    def aligned(self) -> bool:
+        return self.status == "aligned"
+
+    def nav_initial_state(self) -> NavInitialState:
+        """Where navigation starts from this result (position: where the unit stood)."""
+        if not self.aligned:
+            raise AlignerError(f"no navigation from a failed alignment ({self.reason})")
+        assert self.q_enu_flu is not None and self.window_end_s is not None
+        assert self.attitude_cov_rad2 is not None and self.gyro_bias_cov is not None
+        assert self.gyro_bias_rad_s is not None and self.accel_bias_m_s2 is not None
+        assert self.accel_bias_cov is not None
+        return NavInitialState(
+            stamp_s=self.window_end_s,
+            q_enu_flu=self.q_enu_flu,
+            lat_rad=self.lat_rad,
+            lon_rad=self.lon_rad,
+            h_m=self.h_m,
+            attitude_cov_rad2=self.attitude_cov_rad2,
+            gyro_bias_cov=self.gyro_bias_cov,
+            accel_bias_cov=self.accel_bias_cov,
+            gyro_bias_rad_s=self.gyro_bias_rad_s,
+            accel_bias_m_s2=self.accel_bias_m_s2,
+        )
+
+    def to_dict(self) -> dict[str, object]:
+        """The `alignment.json` document (design §7); degrees only in `*_deg` fields."""
+        doc: dict[str, object] = {
+            "status": self.status,
+            "reason": self.reason,
+            "mode": self.mode,
+            "static_window": {"start": self.window_start_s, "end": self.window_end_s},
+            "samples": self.samples,
+            "rate_hz": self.rate_hz,
+        }
+        if not self.aligned:
+            doc.update(
+                attitude=None,
+                coarse=None,
+                gyro_bias_rad_s=None,
+                gyro_bias_stddev_rad_s=None,
+                accel_bias_m_s2=None,
+                accel_bias_stddev_m_s2=None,
+            )
+            return doc
+        assert self.q_enu_flu is not None and self.attitude_cov_rad2 is not None
+        assert self.coarse_q_enu_flu is not None and self.gyro_bias_rad_s is not None
+        assert self.gyro_bias_cov is not None and self.accel_bias_m_s2 is not None
+        assert self.accel_bias_cov is not None
+        rpy = np.degrees(quat_to_euler(self.q_enu_flu))
+        coarse_rpy = np.degrees(quat_to_euler(self.coarse_q_enu_flu))
+        w, x, y, z = (float(v) for v in self.q_enu_flu)
+        doc.update(
+            attitude={
+                "quaternion_xyzw": [x, y, z, w],
+                "roll_deg": float(rpy[0]),
+                "pitch_deg": float(rpy[1]),
+                "yaw_deg": float(rpy[2]),
+                "heading_deg": compass_heading_deg(float(rpy[2])),
+                "stddev_deg": np.degrees(np.sqrt(np.diag(self.attitude_cov_rad2))).tolist(),
+            },
+            coarse={
+                "roll_deg": float(coarse_rpy[0]),
+                "pitch_deg": float(coarse_rpy[1]),
+                "yaw_deg": float(coarse_rpy[2]),
+            },
+            gyro_bias_rad_s=self.gyro_bias_rad_s.tolist(),
+            gyro_bias_stddev_rad_s=np.sqrt(np.diag(self.gyro_bias_cov)).tolist(),
+            accel_bias_m_s2=self.accel_bias_m_s2.tolist(),
+            accel_bias_stddev_m_s2=np.sqrt(np.diag(self.accel_bias_cov)).tolist(),
+        )
+        return doc
+
+
+def gravity_sigma(noise: NoiseModel, gravity_m_s2: float) -> float:
+    """How far |f| at rest may be from gravity without motion: bias and scale error, m/s²."""
+    return math.hypot(float(np.max(noise.accel_bias_sigma_m_s2)), SCALE_TOLERANCE * gravity_m_s2)
+
+
+def compass_heading_deg(yaw_enu_deg: float) -> float:
+    """Compass heading (0 = north, clockwise) of an ENU yaw (0 = east, counter-clockwise)."""
+    return (90.0 - yaw_enu_deg) % 360.0
+
+
+@dataclass
+class _Window:
+    """Samples committed to the static window so far."""
+
+    start_s: float
+    end_s: float
+    samples: int = 0
+    accel_sum: FloatArray = field(default_factory=lambda: np.zeros(3))
+    mag_sum: FloatArray = field(default_factory=lambda: np.zeros(3))
+    mag_count: int = 0
+
+
+class Aligner:
+    """Streaming initial alignment; see the module docstring.
+
+    Parameters
+    ----------
+    config : AlignerConfig
+    noise : NoiseModel of the IMU (Allan analysis); sets the detector, the filter and the
+        bias priors
+    calibration : applied to every sample before anything else (None: identity)
+    """
+
+    def __init__(
+        self,
+        config: AlignerConfig | None = None,
+        noise: NoiseModel | None = None,
+        calibration: Calibration | None = None,
+    ) -> None:
+        self.config = config if config is not None else AlignerConfig()
+        self.noise = noise if noise is not None else NoiseModel.gx2()
+        self.calibration = calibration if calibration is not None else Calibration()
+        self.gravity_m_s2 = float(earth.gravity(self.config.lat_rad, self.config.h_m))
+        self.counts = SampleCounts()
+        self.state = AlignmentState.WAITING
+        self.result: AlignmentResult | None = None
+        self.rate_hz = 0.0
+        self._last_stamp = -math.inf
+        self._startup: list[tuple[float, FloatArray, FloatArray, FloatArray, bool]] = []
+        self._detector: StreamingStaticDetector | None = None
+        self._lag_samples = 0
+        # Samples of the current rest not yet committed (the newest W, plus any bridged
+        # non-quiet run), as (stamp, gyro, accel, mag) rows.
+        self._lag: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._quiet_lost_at: float | None = None
+        self._window: _Window | None = None
+        self._coarse_rows: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._coarse_q: FloatArray | None = None
+        self._navigator: Navigator | None = None
+        self._leftover: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._pending_nav: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+
+    # ------------------------------------------------------------------------- input
+
+    def add(
+        self,
+        stamps_s: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike,
+        mag_t: npt.ArrayLike | None = None,
+    ) -> AlignmentResult | None:
+        """Feed samples (raw readings, FLU, SI); returns the result once alignment ends.
+
+        Parameters
+        ----------
+        stamps_s : (N,) header stamps, s
+        gyro_rad_s, accel_m_s2 : (N, 3) raw readings (the calibration is applied here)
+        mag_t : (N, 3) raw magnetometer readings, tesla, NaN rows where there is none; or
+            None
+
+        After the result, further samples are kept as leftovers (:meth:`leftover`) for the
+        navigation that follows.
+        """
+        t = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
+        n = t.shape[0]
+        w = np.asarray(gyro_rad_s, dtype=np.float64).reshape(n, 3)
+        f = np.asarray(accel_m_s2, dtype=np.float64).reshape(n, 3)
+        m = np.full((n, 3), np.nan) if mag_t is None else np.asarray(mag_t, np.float64)
+        m = m.reshape(n, 3)
+        self.counts.received += n
+        if self.result is not None:
+            self._leftover.extend(zip(t.tolist(), w, f, m, strict=True))
+            return self.result
+        keep, gaps = self._screen(t, w, f)
+        t, w, f, m = t[keep], w[keep], f[keep], m[keep]
+        w = self.calibration.apply_gyro(w)
+        f = self.calibration.apply_accel(f)
+        has_mag = np.all(np.isfinite(m), axis=1)
+        if np.any(has_mag):
+            m[has_mag] = self.calibration.apply_mag(m[has_mag])
+        if self._detector is None:
+            self._startup.extend(zip(t.tolist(), w, f, m, gaps.tolist(), strict=True))
+            if len(self._startup) < _RATE_SAMPLES:
+                return None
+            rows, self._startup = self._startup, []
+            magnitude = float(np.median([np.linalg.norm(r[2]) for r in rows]))
+            if not 0.5 * self.gravity_m_s2 < magnitude < 1.5 * self.gravity_m_s2:
+                self._fail(
+                    f"specific force of the first samples is {magnitude:.3f}, expected about "
+                    f"{self.gravity_m_s2:.3f} m/s^2: accelerometer not in m/s^2 or not working",
+                    bad_input=True,
+                )
+                return self.result
+            self._start_detector(np.array([r[0] for r in rows]))
+            t = np.array([r[0] for r in rows])
+            w, f, m = (np.array([r[i] for r in rows]).reshape(-1, 3) for i in (1, 2, 3))
+            gaps = np.array([r[4] for r in rows], dtype=bool)
+        assert self._detector is not None
+        quiet = self._detector.update(t, w, f).window_static.tolist()
+        for k, tk in enumerate(t.tolist()):
+            if self.result is not None:
+                self._leftover.append((tk, w[k], f[k], m[k]))
+                continue
+            if gaps[k]:
+                self.counts.gaps += 1
+                if self._window is not None:
+                    self._end_window(f"gap in the data at {tk:.3f} s")
+                    if self.result is not None:
+                        self._leftover.append((tk, w[k], f[k], m[k]))
+                        continue
+            self._detect(tk, w[k], f[k], m[k], quiet[k])
+        self._flush_navigator()
+        return self.result
+
+    def _screen(self, t: FloatArray, w: FloatArray, f: FloatArray) -> tuple[BoolArray, BoolArray]:
+        """Which samples may be used (finite, in range, stamps increasing) and gap flags."""
+        counts = self.counts
+        finite = np.isfinite(t) & np.all(np.isfinite(w), axis=1) & np.all(np.isfinite(f), axis=1)
+        counts.non_finite += int(np.count_nonzero(~finite))
+        with np.errstate(invalid="ignore"):
+            in_range = (np.abs(f) <= MAX_ACCEL_M_S2).all(axis=1) & (
+                np.abs(w) <= MAX_GYRO_RAD_S
+            ).all(axis=1)
+        counts.out_of_range += int(np.count_nonzero(finite & ~in_range))
+        keep = finite & in_range
+        gaps = np.zeros(t.shape[0], dtype=bool)
+        last = self._last_stamp
+        max_gap = self.config.max_gap_s
+        for k in np.flatnonzero(keep).tolist():
+            tk = float(t[k])
+            if not tk > last:
+                keep[k] = False
+                counts.non_monotonic += 1
+                continue
+            gaps[k] = tk - last > max_gap and last > -math.inf
+            last = tk
+        self._last_stamp = last
+        return keep, gaps[keep]
+
+    def finish(self) -> AlignmentResult:
+        """End of the data: close the static window as it stands and return the result."""
+        if self.result is None:
+            if self._window is not None:
+                self._end_window("end of data")
+            else:
+                reason = (
+                    "no rest found in the data"
+                    if self.counts.received > self.counts.rejected
+                    else "no valid samples"
+                )
+                self._fail(reason, bad_input=self.counts.received == self.counts.rejected)
+        assert self.result is not None
+        return self.result
+
+    def leftover(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Raw samples given after the window's end: (stamps, gyro, accel, mag)."""
+        rows = self._leftover
+        if not rows:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3))
+        t = np.array([r[0] for r in rows])
+        return (t, *(np.array([r[i] for r in rows]) for i in (1, 2, 3)))  # type: ignore[return-value]
+
+    # --------------------------------------------------------------------- internals
+
+    def _start_detector(self, stamps: FloatArray) -> None:
+        self.rate_hz = float(1.0 / np.median(np.diff(stamps)))
+        cfg = self.config
+        glrt = GlrtConfig.from_noise_model(
+            self.noise,
+            self.rate_hz,
+            window_s=cfg.detector_window_s,
+            false_alarm=cfg.detector_false_alarm,
+            bias_sigmas=cfg.detector_bias_sigmas,
+            margin=cfg.detector_margin,
+            gravity_m_s2=self.gravity_m_s2,
+            gravity_sigma_m_s2=gravity_sigma(self.noise, self.gravity_m_s2),
+        )
+        self._detector = StreamingStaticDetector(glrt)
+        self._lag_samples = glrt.window
+
+    def _detect(self, t: float, w: FloatArray, f: FloatArray, m: FloatArray, quiet: bool) -> None:
+        """One sample through the rest state machine (``quiet``: its window is static)."""
+        if self._window is None:
+            if quiet:
+                self._window = _Window(start_s=t, end_s=t)
+                self.state = AlignmentState.COARSE
+                self._lag = [(t, w, f, m)]
+                self._quiet_lost_at = None
+            return
+        self._lag.append((t, w, f, m))
+        if quiet:
+            self._quiet_lost_at = None
+            while len(self._lag) > self._lag_samples:
+                self._commit(self._lag.pop(0))
+                if self.result is not None:
+                    self._leftover.extend(self._lag)
+                    self._lag = []
+                    return
+            return
+        if self._quiet_lost_at is None:
+            self._quiet_lost_at = t
+        if t - self._quiet_lost_at > self.config.motion_gap_s:
+            self._end_window(f"motion detected at {self._quiet_lost_at:.3f} s")
+            if self.result is not None:
+                self._leftover.extend(self._lag)
+                self._lag = []
+
+    def _commit(self, row: tuple[float, FloatArray, FloatArray, FloatArray]) -> None:
+        """A sample of the static window: into the coarse sums and the filter."""
+        t, _, f, m = row
+        win = self._window
+        assert win is not None
+        if win.samples == 0:
+            win.start_s = t
+        win.end_s = t
+        win.samples += 1
+        self.counts.in_window += 1
+        has_mag = bool(np.all(np.isfinite(m)))
+        self.counts.mag_in_window += has_mag
+        if self._coarse_q is None or self.config.mode == "coarse":
+            win.accel_sum += f
+            if has_mag:
+                win.mag_sum += m
+                win.mag_count += 1
+        if self._coarse_q is None:
+            self._coarse_rows.append(row)
+            if t - win.start_s >= self.config.coarse_s:
+                self._coarse_alignment()
+        elif self._navigator is not None:
+            self._pending_nav.append(row)
+        if self.result is None and t - win.start_s >= self.config.max_static_s:
+            self._end_window(f"static window reached its maximum of {self.config.max_static_s:g} s")
+
+    def _coarse_alignment(self) -> None:
+        win = self._window
+        assert win is not None
+        accel = win.accel_sum / win.samples
+        magnitude = float(np.linalg.norm(accel))
+        if abs(magnitude - self.gravity_m_s2) > GRAVITY_TOLERANCE * self.gravity_m_s2:
+            self._fail(
+                f"specific force at rest is {magnitude:.3f}, expected about "
+                f"{self.gravity_m_s2:.3f} m/s^2: accelerometer not in m/s^2 or not working",
+                bad_input=True,
+            )
+            return
+        cfg = self.config
+        if cfg.use_mag:
+            if win.mag_count == 0:
+                self._fail(
+                    "no magnetometer samples during the rest: heading needs them "
+                    "(check the magnetometer topic, or set use_mag false)",
+                    bad_input=True,
+                )
+                return
+            mag = win.mag_sum / win.mag_count
+        else:
+            mag = None
+        try:
+            self._coarse_q = self._coarse_from(accel, mag)
+        except coarse.CoarseAlignmentError as error:
+            self._fail(f"coarse alignment impossible: {error}")
+            return
+        self.state = AlignmentState.FINE if cfg.mode != "coarse" else AlignmentState.COARSE
+        if cfg.mode == "coarse":
+            self._coarse_rows = []
+            return
+        P0 = self._coarse_covariance(accel, mag, win.end_s - win.start_s)
+        self._navigator = Navigator(
+            self._initial_state(self._coarse_q, win.start_s, P0),
+            self.noise,
+            cfg.nav_config(),
+        )
+        rows, self._coarse_rows = self._coarse_rows, []
+        self._pending_nav = rows
+        self._flush_navigator()
+
+    def _coarse_from(self, accel: FloatArray, mag: FloatArray | None) -> FloatArray:
+        """Coarse attitude: leveling plus magnetic heading, or yaw 0 without magnetometer."""
+        if mag is not None:
+            return coarse.coarse_alignment(accel, mag, self.config.declination_rad).q_enu_flu
+        roll, pitch = coarse.level(accel)
+        return euler_to_quat(roll, pitch, 0.0)
+
+    def _coarse_covariance(
+        self, accel: FloatArray, mag: FloatArray | None, duration_s: float
+    ) -> FloatArray:
+        """Error covariance (15 states) of a coarse alignment from these window means.
+
+        A horizontal accelerometer bias tilts the leveled frame by bias / g and, through the
+        field's inclination, turns the magnetic heading: the attitude error is ``J b`` with
+        ``J`` the Jacobian of the coarse attitude with respect to the bias (taken by finite
+        differences of the very function used). Keeping that correlation in the prior is
+        what stops the filter from claiming a tilt better than bias / g at rest.
+        """
+        noise, cfg = self.noise, self.config
+        q0 = self._coarse_from(accel, mag)
+        step = 1e-4  # m/s^2: far above rounding, far below the bias
+        J = np.empty((3, 3))
+        for i in range(3):
+            biased = accel.copy()
+            biased[i] -= step
+            J[:, i] = quat_to_rotvec(
+                quat_multiply(self._coarse_from(biased, mag), quat_conjugate(q0))
+            )
+        J /= step
+        P_ba = np.diag(noise.accel_bias_sigma_m_s2**2)
+        level_noise = float(np.max(noise.accel_vrw_m_s_sqrt_s)) / (
+            self.gravity_m_s2 * math.sqrt(duration_s)
+        )
+        win = self._window
+        mag_samples = max(1, win.mag_count if win is not None else 1)
+        # The magnetic reference's own error plus its noise averaged over the window.
+        yaw = (
+            math.hypot(self._mag_heading_sigma(), cfg.mag_sigma_rad / math.sqrt(mag_samples))
+            if cfg.use_mag
+            else math.pi
+        )
+        P = np.zeros((em.N_BASE, em.N_BASE))
+        P[em.POS, em.POS] = np.eye(3) * 1e-6
+        P[em.VEL, em.VEL] = np.eye(3) * 1e-6
+        P[em.ATT, em.ATT] = J @ P_ba @ J.T + np.diag([level_noise**2, level_noise**2, yaw**2])
+        P[em.ATT, em.ACCEL_BIAS] = J @ P_ba
+        P[em.ACCEL_BIAS, em.ATT] = P_ba @ J.T
+        P[em.ACCEL_BIAS, em.ACCEL_BIAS] = P_ba
+        P[em.GYRO_BIAS, em.GYRO_BIAS] = np.diag(noise.gyro_bias_sigma_rad_s**2)
+        return 0.5 * (P + P.T)
+
+    def _mag_heading_sigma(self) -> float:
+        """Heading uncertainty of the magnetic reference itself (calibration residual)."""
+        return self.config.mag_heading_bias_sigma_rad
+
+    def _initial_state(self, q: FloatArray, stamp: float, P: FloatArray) -> NavInitialState:
+        cfg, noise = self.config, self.noise
+        return NavInitialState(
+            stamp_s=stamp,
+            q_enu_flu=q,
+            lat_rad=cfg.lat_rad,
+            lon_rad=cfg.lon_rad,
+            h_m=cfg.h_m,
+            attitude_cov_rad2=P[em.ATT, em.ATT],
+            gyro_bias_cov=noise.gyro_bias_sigma_rad_s**2,
+            accel_bias_cov=noise.accel_bias_sigma_m_s2**2,
+            covariance=P,
+        )
+
+    def _flush_navigator(self) -> None:
+        nav, rows = self._navigator, self._pending_nav
+        if nav is None or not rows or self.state is not AlignmentState.FINE:
+            return
+        self._pending_nav = []
+        t = np.array([r[0] for r in rows])
+        nav.process(
+            t,
+            np.array([r[1] for r in rows]),
+            np.array([r[2] for r in rows]),
+            np.array([r[3] for r in rows]),
+            np.ones(t.shape[0], dtype=bool),
+        )
+
+    def _end_window(self, why: str) -> None:
+        win = self._window
+        cfg = self.config
+        duration = 0.0 if win is None or win.samples == 0 else win.end_s - win.start_s
+        if win is None or duration < cfg.min_static_s or self._coarse_q is None:
+            if self.state is not AlignmentState.FAILED:
+                self._fail(
+                    f"{why} after {duration:.2f} s of rest; at least {cfg.min_static_s:g} s needed"
+                )
+            return
+        if cfg.mode == "coarse":
+            accel = win.accel_sum / win.samples
+            mag = win.mag_sum / win.mag_count if cfg.use_mag and win.mag_count else None
+            q = self._coarse_from(accel, mag)
+            P = self._coarse_covariance(accel, mag, win.end_s - win.start_s)
+            self._finish(why, q=q, P=P, gyro_bias=np.zeros(3), accel_bias=np.zeros(3), coarse_q=q)
+            return
+        self._flush_navigator()
+        nav = self._navigator
+        assert nav is not None
+        rejected = sum(nav.ekf.rejected.values())
+        accepted = sum(nav.ekf.accepted.values())
+        if accepted == 0 or rejected > 0.05 * (accepted + rejected):
+            self._fail(
+                f"diverging innovations: {rejected} of {accepted + rejected} updates rejected "
+                "by the chi-square gate"
+            )
+            return
+        P = np.array(nav.covariance)
+        if cfg.use_mag and cfg.mode == "full":
+            # The heading updates average the magnetometer's noise, not its systematic error.
+            P[8, 8] += self._mag_heading_sigma() ** 2
+        self._finish(
+            why,
+            q=nav.q_enu_flu,
+            P=P,
+            gyro_bias=nav.gyro_bias_rad_s,
+            accel_bias=nav.accel_bias_m_s2,
+            coarse_q=self._coarse_q,
+        )
+
+    def _finish(
+        self,
+        why: str,
+        *,
+        q: FloatArray,
+        P: FloatArray,
+        gyro_bias: FloatArray,
+        accel_bias: FloatArray,
+        coarse_q: FloatArray,
+    ) -> None:
+        win = self._window
+        assert win is not None
+        cfg = self.config
+        self.state = AlignmentState.ALIGNED
+        self.result = AlignmentResult(
+            status="aligned",
+            reason=why,
+            mode=cfg.mode,
+            window_start_s=win.start_s,
+            window_end_s=win.end_s,
+            q_enu_flu=np.array(q, dtype=np.float64),
+            attitude_cov_rad2=np.array(P[em.ATT, em.ATT]),
+            coarse_q_enu_flu=np.array(coarse_q, dtype=np.float64),
+            gyro_bias_rad_s=np.array(gyro_bias, dtype=np.float64),
+            gyro_bias_cov=np.array(P[em.GYRO_BIAS, em.GYRO_BIAS]),
+            accel_bias_m_s2=np.array(accel_bias, dtype=np.float64),
+            accel_bias_cov=np.array(P[em.ACCEL_BIAS, em.ACCEL_BIAS]),
+            samples=win.samples,
+            rate_hz=self.rate_hz,
+            lat_rad=cfg.lat_rad,
+            lon_rad=cfg.lon_rad,
+            h_m=cfg.h_m,
+            declination_rad=cfg.declination_rad,
+        )
+
+    def _fail(self, reason: str, bad_input: bool = False) -> None:
+        win = self._window
+        self.state = AlignmentState.FAILED
+        self.result = AlignmentResult(
+            status="failed",
+            reason=reason,
+            mode=self.config.mode,
+            bad_input=bad_input,
+            window_start_s=None if win is None else win.start_s,
+            window_end_s=None if win is None else win.end_s,
+            samples=0 if win is None else win.samples,
+            rate_hz=self.rate_hz,
+            lat_rad=self.config.lat_rad,
+            lon_rad=self.config.lon_rad,
+            h_m=self.config.h_m,
+            declination_rad=self.config.declination_rad,
+        )

@@ -1,0 +1,764 @@
+"""Navigator: quaternion strapdown at the IMU rate plus the closed-loop error-state EKF.
+
+The strapdown (:mod:`inalign_core.strapdown`) integrates every IMU sample after removing the
+estimated sensor biases (and scale factors); the EKF (:mod:`inalign_core.ekf`) propagates
+the covariance of the error model (:mod:`inalign_core.error_model`) at the filter rate and,
+whenever the caller's static detector says the unit is still, applies zero angular rate
+(ZARU), zero velocity (ZUPT) and optionally position hold; with a magnetometer it also
+applies a heading update. Every accepted update is fed back into the strapdown and the bias
+estimates and the error state is zeroed (complementary, closed-loop filter).
+
+Covariance propagation between filter epochs uses one step over the whole interval: the
+system matrix is built from the attitude averaged between the two epochs and the specific
+force averaged over the interval, and discretised by the Van Loan series (order 2 up to
+50 ms, order 3 up to 1 s, the exact Van Loan solution beyond). While moving, a lower
+``moving_filter_rate_hz`` may be used. The attitude covariance is that of the phi angle
+(rotation-vector error about the ENU axes).
+
+Two details keep the covariance honest at rest. The system matrix uses the known specific
+force (gravity) and rate (Earth rate) instead of the measured ones: measured noise used as a
+known coefficient would make heading and scale factors look observable. And the ZARU, which
+averages the very gyro samples whose noise drove the attitude over the interval, is applied
+first after the prediction with that cross-covariance (correlated process and measurement
+noise); treated as independent, the tilt drift seen by the ZUPTs and the ZARU would count
+the same noise twice and make the horizontal gyro biases overconfident.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from inalign_core import aiding, earth, ekf
+from inalign_core import error_model as em
+from inalign_core.imu import NoiseModel
+from inalign_core.rotation import quat_conjugate, quat_rotate, quat_to_dcm, skew
+from inalign_core.strapdown import Strapdown
+from inalign_core.types import FloatArray
+
+
+class NavigationError(ValueError):
+    """Invalid initial state, configuration or input arrays given to the Navigator."""
+
+
+def _cov3(value: npt.ArrayLike, name: str) -> FloatArray:
+    """A (3, 3) covariance from a matrix, a (3,) variance vector or a scalar variance."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim <= 1:
+        arr = np.diag(np.broadcast_to(arr, (3,)))
+    if arr.shape != (3, 3) or not np.all(np.isfinite(arr)):
+        raise NavigationError(f"{name} must be a finite (3, 3) covariance, got shape {arr.shape}")
+    return np.array(arr)
+
+
+@dataclass(frozen=True, eq=False)
+class NavInitialState:
+    """Where navigation starts: attitude, position, velocity, bias estimates, covariances.
+
+    Attributes
+    ----------
+    stamp_s : time of the state, s (samples before it are ignored)
+    q_enu_flu : (4,) attitude, scalar first
+    lat_rad, lon_rad, h_m : geodetic position; also the origin of the ENU output
+    vel_enu_m_s : (3,) velocity, m/s
+    gyro_bias_rad_s, accel_bias_m_s2 : (3,) bias estimates (FLU), subtracted from readings
+    attitude_cov_rad2 : (3, 3) covariance of the phi angle (ENU), rad^2
+    gyro_bias_cov, accel_bias_cov : (3, 3) bias covariances, (rad/s)^2 and (m/s^2)^2
+    position_cov_m2 : (3, 3) ENU position covariance (the origin is the start: small)
+    velocity_cov : (3, 3) ENU velocity covariance, (m/s)^2
+    gyro_scale, accel_scale : (3,) scale-factor estimates (used with scale-factor states)
+    gyro_scale_cov, accel_scale_cov : (3, 3) their covariances
+    covariance : optional full (n, n) covariance in the error-state order; when given it
+        replaces the blocks above (keeps e.g. the tilt / accelerometer-bias correlation
+        built up during alignment)
+
+    Any covariance may also be given as a (3,) vector of variances or a scalar.
+    """
+
+    stamp_s: float
+    q_enu_flu: FloatArray
+    lat_rad: float
+    lon_rad: float
+    h_m: float
+    attitude_cov_rad2: FloatArray
+    gyro_bias_cov: FloatArray
+    accel_bias_cov: FloatArray
+    vel_enu_m_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+    gyro_bias_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+    accel_bias_m_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
+    position_cov_m2: FloatArray = field(default_factory=lambda: np.eye(3) * 1e-6)
+    velocity_cov: FloatArray = field(default_factory=lambda: np.eye(3) * 1e-4)
+    gyro_scale: FloatArray = field(default_factory=lambda: np.zeros(3))
+    accel_scale: FloatArray = field(default_factory=lambda: np.zeros(3))
+    gyro_scale_cov: FloatArray = field(default_factory=lambda: np.eye(3) * 1e-4)
+    accel_scale_cov: FloatArray = field(default_factory=lambda: np.eye(3) * 1e-4)
+    covariance: FloatArray | None = None
+
+    def initial_covariance(self, n_states: int) -> FloatArray:
+        """The (n, n) initial error-state covariance."""
+        if self.covariance is not None:
+            P = np.asarray(self.covariance, dtype=np.float64)
+            if P.shape != (n_states, n_states):
+                raise NavigationError(
+                    f"covariance must have shape ({n_states}, {n_states}), got {P.shape}"
+                )
+            return np.array(P)
+        P = np.zeros((n_states, n_states))
+        P[em.POS, em.POS] = _cov3(self.position_cov_m2, "position_cov_m2")
+        P[em.VEL, em.VEL] = _cov3(self.velocity_cov, "velocity_cov")
+        P[em.ATT, em.ATT] = _cov3(self.attitude_cov_rad2, "attitude_cov_rad2")
+        P[em.GYRO_BIAS, em.GYRO_BIAS] = _cov3(self.gyro_bias_cov, "gyro_bias_cov")
+        P[em.ACCEL_BIAS, em.ACCEL_BIAS] = _cov3(self.accel_bias_cov, "accel_bias_cov")
+        if n_states == em.N_WITH_SCALE:
+            P[em.GYRO_SCALE, em.GYRO_SCALE] = _cov3(self.gyro_scale_cov, "gyro_scale_cov")
+            P[em.ACCEL_SCALE, em.ACCEL_SCALE] = _cov3(self.accel_scale_cov, "accel_scale_cov")
+        return P
+
+
+@dataclass(frozen=True)
+class NavConfig:
+    """Navigator settings.
+
+    Attributes
+    ----------
+    filter_rate_hz : covariance propagation / update rate while static (at most the IMU
+        rate); also while moving unless ``moving_filter_rate_hz`` is set
+    moving_filter_rate_hz : covariance propagation (and magnetometer update) rate while
+        not static, or None for ``filter_rate_hz``. Without ZUPT/ZARU nothing needs the
+        covariance at the IMU rate, and one longer step (order-3 series) is as accurate
+        and far cheaper on long replays.
+    zupt_when_static, zaru_when_static, position_hold_when_static : aiding applied while
+        the caller's static flag is set (position hold keeps the position where the unit
+        came to rest)
+    mag_heading : apply magnetometer heading updates when magnetometer data is given
+    mag_rate_hz : at most this many heading updates per second
+    declination_rad : magnetic declination, east positive (0: "north" is magnetic north)
+    zupt_sigma_m_s : residual motion allowed by a ZUPT, m/s
+    position_hold_sigma_m : position hold standard deviation, m
+    zaru_sigma_floor_rad_s : added (root-sum-square) to the white noise of the averaged
+        gyro reading in a ZARU, for vibration, rad/s
+    mag_sigma_rad : heading measurement standard deviation, rad
+    gate_probability : chi-square gate probability of each update
+    scale_factors : estimate gyro and accelerometer scale factors (21 states)
+    bias_model : "random_walk" or "gauss_markov" (see :class:`inalign_core.error_model.ErrorModel`)
+    max_gap_s : a larger stamp step is a gap: not integrated, only the covariance grows
+        (must exceed the sample interval: 0.2 s suits 100 Hz, not 5 Hz data)
+    """
+
+    filter_rate_hz: float = 100.0
+    moving_filter_rate_hz: float | None = None
+    zupt_when_static: bool = True
+    zaru_when_static: bool = True
+    position_hold_when_static: bool = False
+    mag_heading: bool = True
+    mag_rate_hz: float = 10.0
+    declination_rad: float = 0.0
+    zupt_sigma_m_s: float = 0.01
+    position_hold_sigma_m: float = 0.01
+    zaru_sigma_floor_rad_s: float = 0.0
+    mag_sigma_rad: float = math.radians(3.0)
+    gate_probability: float = 0.9999
+    scale_factors: bool = False
+    bias_model: em.BiasModel = "random_walk"
+    max_gap_s: float = 0.2
+
+    def __post_init__(self) -> None:
+        for name in (
+            "filter_rate_hz",
+            "mag_rate_hz",
+            "zupt_sigma_m_s",
+            "position_hold_sigma_m",
+            "mag_sigma_rad",
+            "max_gap_s",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise NavigationError(f"NavConfig.{name} must be positive, got {value!r}")
+        moving = self.moving_filter_rate_hz
+        if moving is not None and not (math.isfinite(moving) and moving > 0.0):
+            raise NavigationError(
+                f"NavConfig.moving_filter_rate_hz must be positive or None, got {moving!r}"
+            )
+        floor = self.zaru_sigma_floor_rad_s
+        if not (math.isfinite(floor) and floor >= 0.0):
+            raise NavigationError(f"NavConfig.zaru_sigma_floor_rad_s must be >= 0, got {floor!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class NavOutput:
+    """Navigation outputs at the accepted input samples (N of them; N = 1 for :meth:`step`).
+
+    Attributes
+    ----------
+    stamp_s : (N,) s
+    q_enu_flu : (N, 4) attitude
+    pos_enu_m : (N, 3) position in the ENU frame at the start point, m
+    vel_enu_m_s : (N, 3) velocity in ENU, m/s
+    vel_body_m_s : (N, 3) velocity in the body frame (FLU), m/s
+    omega_body_rad_s : (N, 3) bias-corrected angular velocity of the body relative to ENU,
+        in FLU, rad/s
+    pose_cov : (N, 6, 6) covariance of [position ENU (m), phi angle ENU (rad)]
+    twist_cov : (N, 6, 6) covariance of [vel_body (m/s), omega_body (rad/s)]
+    """
+
+    stamp_s: FloatArray
+    q_enu_flu: FloatArray
+    pos_enu_m: FloatArray
+    vel_enu_m_s: FloatArray
+    vel_body_m_s: FloatArray
+    omega_body_rad_s: FloatArray
+    pose_cov: FloatArray
+    twist_cov: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.stamp_s.shape[0])
+
+
+@dataclass
+class NavStats:
+    """Counters of what the Navigator did with its input.
+
+    Attributes
+    ----------
+    samples : samples integrated
+    before_start : samples older than the initial state, ignored
+    non_monotonic : samples whose stamp did not increase, dropped
+    non_finite : samples with NaN/Inf in gyro, accel or stamp, dropped
+    gaps : stamp steps longer than ``max_gap_s`` (not integrated)
+    filter_steps : covariance propagations
+    mag_unusable : magnetometer samples with no usable heading (field vertical or zero)
+    """
+
+    samples: int = 0
+    before_start: int = 0
+    non_monotonic: int = 0
+    non_finite: int = 0
+    gaps: int = 0
+    filter_steps: int = 0
+    mag_unusable: int = 0
+
+
+def _dcm(q: FloatArray) -> FloatArray:
+    """``C_enu_flu`` of a unit quaternion, on scalars (``rotation.quat_to_dcm`` for one)."""
+    w, x, y, z = (float(c) for c in q)
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        ]
+    )
+
+
+def _as_series(a: npt.ArrayLike, n: int, name: str) -> FloatArray:
+    arr = np.asarray(a, dtype=np.float64)
+    if arr.shape != (n, 3):
+        raise NavigationError(f"{name} must have shape ({n}, 3), got {arr.shape}")
+    return arr
+
+
+class Navigator:
+    """Strapdown navigation with the closed-loop EKF and stationary / magnetic aiding.
+
+    Parameters
+    ----------
+    initial : NavInitialState
+    noise : NoiseModel of the IMU (Allan-derived); sets the process noise and the ZARU noise
+    config : NavConfig
+
+    Notes
+    -----
+    Inputs are calibrated readings (``Calibration.apply_*`` already applied), gyro in rad/s,
+    accelerometer in m/s^2 (specific force), magnetometer in tesla, all in the IMU's FLU
+    frame, with stamps in seconds from the sample headers.
+    """
+
+    def __init__(
+        self, initial: NavInitialState, noise: NoiseModel, config: NavConfig | None = None
+    ) -> None:
+        self.config = config if config is not None else NavConfig()
+        cfg = self.config
+        self.noise = noise
+        self.model = em.ErrorModel(
+            em.ProcessNoise.from_noise_model(noise),
+            scale_factors=cfg.scale_factors,
+            bias_model=cfg.bias_model,
+        )
+        n = self.model.n_states
+        try:
+            self.ekf = ekf.ErrorStateEkf(
+                initial.initial_covariance(n), gate_probability=cfg.gate_probability
+            )
+        except ekf.EkfError as exc:
+            raise NavigationError(f"initial covariance: {exc}") from None
+        q0 = np.asarray(initial.q_enu_flu, dtype=np.float64)
+        self._strapdown = Strapdown(
+            q0,
+            np.asarray(initial.vel_enu_m_s, dtype=np.float64),
+            float(initial.lat_rad),
+            float(initial.lon_rad),
+            float(initial.h_m),
+            stamp_s=float(initial.stamp_s),
+        )
+        self.lla0 = np.array([initial.lat_rad, initial.lon_rad, initial.h_m], dtype=np.float64)
+        self._start_stamp = float(initial.stamp_s)
+        self._bg = [float(v) for v in initial.gyro_bias_rad_s]
+        self._ba = [float(v) for v in initial.accel_bias_m_s2]
+        self._sg = [float(v) for v in initial.gyro_scale] if cfg.scale_factors else [0.0] * 3
+        self._sa = [float(v) for v in initial.accel_scale] if cfg.scale_factors else [0.0] * 3
+        self._period = 1.0 / cfg.filter_rate_hz
+        self._moving_period = (
+            self._period if cfg.moving_filter_rate_hz is None else 1.0 / cfg.moving_filter_rate_hz
+        )
+        self._mag_period = 1.0 / cfg.mag_rate_hz
+        self._gyro_white_var = noise.gyro_arw_rad_sqrt_s**2
+        # Previous raw sample (stamp, gyro, accel) for the trapezoidal increments.
+        self._prev: tuple[float, list[float], list[float]] | None = None
+        self._last_dt = 0.0
+        # Accumulators over the current filter interval.
+        self._acc_dt = 0.0
+        self._acc_fn = [0.0, 0.0, 0.0]
+        self._acc_dtheta_raw = [0.0, 0.0, 0.0]
+        self._acc_dv_raw = [0.0, 0.0, 0.0]
+        self._C_prev_epoch = _dcm(q0)
+        self._last_mag_stamp = -math.inf
+        # Latest usable magnetometer reading of the current filter interval.
+        self._pending_mag: list[float] | None = None
+        self._was_static = False
+        self._hold_lla: tuple[float, float, float] | None = None
+        self._F = np.zeros((n, n))
+        self.stats = NavStats()
+        # (P, q, v, sample dt) at the last filter epoch: the outputs' covariances.
+        self._epoch_record = self._record(q0, self._strapdown.v_enu)
+        self._g_cache = (math.nan, math.nan, 0.0)
+
+    # --- state ---------------------------------------------------------------------------
+
+    @property
+    def n_states(self) -> int:
+        """Number of error states (15 or 21)."""
+        return self.model.n_states
+
+    @property
+    def q_enu_flu(self) -> FloatArray:
+        """Current attitude, (4,)."""
+        return self._strapdown.q_enu_flu
+
+    @property
+    def vel_enu_m_s(self) -> FloatArray:
+        """Current velocity in ENU, (3,) m/s."""
+        return self._strapdown.v_enu
+
+    @property
+    def lla(self) -> FloatArray:
+        """Current ``[lat_rad, lon_rad, h_m]``."""
+        return self._strapdown.lla
+
+    @property
+    def pos_enu_m(self) -> FloatArray:
+        """Current position in the ENU frame at the start point, (3,) m."""
+        return earth.lla_to_enu(self._strapdown.lla, self.lla0)
+
+    @property
+    def gyro_bias_rad_s(self) -> FloatArray:
+        """Current gyro bias estimate (FLU), (3,) rad/s."""
+        return np.array(self._bg)
+
+    @property
+    def accel_bias_m_s2(self) -> FloatArray:
+        """Current accelerometer bias estimate (FLU), (3,) m/s^2."""
+        return np.array(self._ba)
+
+    @property
+    def gyro_scale(self) -> FloatArray:
+        """Current gyro scale-factor estimate, (3,)."""
+        return np.array(self._sg)
+
+    @property
+    def accel_scale(self) -> FloatArray:
+        """Current accelerometer scale-factor estimate, (3,)."""
+        return np.array(self._sa)
+
+    @property
+    def covariance(self) -> FloatArray:
+        """Current error-state covariance, (n, n) (a copy)."""
+        return self.ekf.P.copy()
+
+    @property
+    def stamp_s(self) -> float:
+        """Time of the current state, s."""
+        return float(self._strapdown.stamp_s)
+
+    # --- processing ----------------------------------------------------------------------
+
+    def step(
+        self,
+        stamp_s: float,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike,
+        mag_t: npt.ArrayLike | None = None,
+        static: bool = False,
+    ) -> NavOutput | None:
+        """Process one sample; returns its output, or None if the sample was dropped."""
+        out = self.process(
+            np.array([stamp_s], dtype=np.float64),
+            np.asarray(gyro_rad_s, dtype=np.float64).reshape(1, 3),
+            np.asarray(accel_m_s2, dtype=np.float64).reshape(1, 3),
+            None if mag_t is None else np.asarray(mag_t, dtype=np.float64).reshape(1, 3),
+            np.array([static]),
+        )
+        return out if len(out) == 1 else None
+
+    def process(
+        self,
+        stamps_s: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike,
+        mag_t: npt.ArrayLike | None = None,
+        static_flags: npt.ArrayLike | None = None,
+    ) -> NavOutput:
+        """Process a batch of samples in stamp order.
+
+        Parameters
+        ----------
+        stamps_s : (N,) sample stamps, s
+        gyro_rad_s : (N, 3) calibrated angular rate (FLU), rad/s
+        accel_m_s2 : (N, 3) calibrated specific force (FLU), m/s^2
+        mag_t : (N, 3) calibrated magnetic field (FLU), tesla, or None; rows with NaN
+            are treated as "no magnetometer sample"
+        static_flags : (N,) bool, True where the unit is at rest, or None (never at rest)
+
+        Returns
+        -------
+        NavOutput at the accepted samples (dropped samples are counted in :attr:`stats`)
+        """
+        t = np.asarray(stamps_s, dtype=np.float64)
+        if t.ndim != 1:
+            raise NavigationError(f"stamps_s must have shape (N,), got {t.shape}")
+        n = t.shape[0]
+        w = _as_series(gyro_rad_s, n, "gyro_rad_s")
+        f = _as_series(accel_m_s2, n, "accel_m_s2")
+        m = None if mag_t is None else _as_series(mag_t, n, "mag_t")
+        if static_flags is None:
+            st = np.zeros(n, dtype=bool)
+        else:
+            st = np.asarray(static_flags, dtype=bool)
+            if st.shape != (n,):
+                raise NavigationError(f"static_flags must have shape ({n},), got {st.shape}")
+        finite = np.isfinite(t) & np.all(np.isfinite(w), axis=1) & np.all(np.isfinite(f), axis=1)
+        mag_ok = np.zeros(n, dtype=bool) if m is None else np.all(np.isfinite(m), axis=1)
+        t_list = t.tolist()
+        w_list = w.tolist()
+        f_list = f.tolist()
+        finite_list = finite.tolist()
+        static_list = st.tolist()
+        mag_ok_list = mag_ok.tolist()
+        use_mag = m is not None and self.config.mag_heading
+        m_list: list[list[float]] = [] if m is None else m.tolist()
+
+        rec_idx: list[int] = []
+        rec_state: list[FloatArray] = []
+        rec_w: list[list[float]] = []
+        rec_cov: list[int] = []
+        covs = [self._epoch_record]
+        sd = self._strapdown
+        for k in range(n):
+            if not finite_list[k]:
+                self.stats.non_finite += 1
+                continue
+            tk = t_list[k]
+            if tk < self._start_stamp:
+                self.stats.before_start += 1
+                continue
+            wk, fk = w_list[k], f_list[k]
+            prev = self._prev
+            if prev is not None:
+                dt = tk - prev[0]
+                if not dt > 0.0:
+                    self.stats.non_monotonic += 1
+                    continue
+                if dt > self.config.max_gap_s:
+                    self.stats.gaps += 1
+                    # Not integrated: the state is held and the covariance grows over the gap.
+                    self._filter_epoch(self._acc_dt + dt, static=False, mag=None, stamp=tk)
+                    covs.append(self._epoch_record)
+                    sd.stamp_s = tk
+                else:
+                    self._integrate(prev, wk, fk, dt)
+                    self._last_dt = dt
+                    self._acc_dt += dt
+                    if use_mag and mag_ok_list[k]:
+                        self._pending_mag = m_list[k]
+                    period = self._period if static_list[k] else self._moving_period
+                    if self._acc_dt + 0.5 * dt >= period:
+                        self._filter_epoch(
+                            self._acc_dt, static=static_list[k], mag=self._pending_mag, stamp=tk
+                        )
+                        covs.append(self._epoch_record)
+            else:
+                sd.stamp_s = tk
+            self._prev = (tk, wk, fk)
+            self.stats.samples += 1
+            rec_idx.append(k)
+            rec_state.append(np.concatenate([sd.q_enu_flu, sd.v_enu, sd.lla]))
+            rec_w.append(self._corrected_gyro(wk))
+            rec_cov.append(len(covs) - 1)
+        return self._outputs(t, rec_idx, rec_state, rec_w, rec_cov, covs)
+
+    # --- internals -----------------------------------------------------------------------
+
+    def _corrected_gyro(self, w: list[float]) -> list[float]:
+        bg, sg = self._bg, self._sg
+        return [
+            (w[0] - bg[0]) / (1.0 + sg[0]),
+            (w[1] - bg[1]) / (1.0 + sg[1]),
+            (w[2] - bg[2]) / (1.0 + sg[2]),
+        ]
+
+    def _integrate(
+        self,
+        prev: tuple[float, list[float], list[float]],
+        w: list[float],
+        f: list[float],
+        dt: float,
+    ) -> None:
+        """One strapdown step from the previous sample to this one, with corrected rates."""
+        _, w0, f0 = prev
+        bg, ba, sg, sa = self._bg, self._ba, self._sg, self._sa
+        h = 0.5 * dt
+        dth_raw = [(w0[i] + w[i]) * h for i in range(3)]
+        dv_raw = [(f0[i] + f[i]) * h for i in range(3)]
+        dth = [(dth_raw[i] - bg[i] * dt) / (1.0 + sg[i]) for i in range(3)]
+        dv = [(dv_raw[i] - ba[i] * dt) / (1.0 + sa[i]) for i in range(3)]
+        self._strapdown.update(np.array(dth), np.array(dv), dt)
+        fe, fn, fu = self._strapdown.specific_force_enu.tolist()
+        acc = self._acc_fn
+        acc[0] += fe * dt
+        acc[1] += fn * dt
+        acc[2] += fu * dt
+        a_th, a_v = self._acc_dtheta_raw, self._acc_dv_raw
+        for i in range(3):
+            a_th[i] += dth_raw[i]
+            a_v[i] += dv_raw[i]
+
+    def _filter_epoch(
+        self, T: float, *, static: bool, mag: list[float] | None, stamp: float
+    ) -> None:
+        """Propagate the covariance over ``T`` seconds, then apply the aiding and feed back."""
+        cfg = self.config
+        sd = self._strapdown
+        q = sd.q_enu_flu
+        v = sd.v_enu
+        lat, lon, h = sd.lat_rad, sd.lon_rad, sd.h_m
+        C_now = _dcm(q)
+        C_mean = 0.5 * (C_now + self._C_prev_epoch)
+        T_acc = self._acc_dt
+        if T_acc > 0.0:
+            inv = 1.0 / T_acc
+            f_n = np.array(self._acc_fn) * inv
+            w_b_raw = np.array(self._acc_dtheta_raw) * inv
+            f_b_raw = np.array(self._acc_dv_raw) * inv
+        else:
+            # A gap right after an epoch: no samples in the interval.
+            f_n = sd.specific_force_enu
+            w_b_raw = np.zeros(3)
+            f_b_raw = C_now.T @ f_n
+        if static:
+            # At rest the true specific force is the reaction to gravity and the true rate
+            # Earth rate. The measured ones carry sensor noise (and the attitude error);
+            # used as known coefficients (f x phi, diag(w) ds) they would make heading and
+            # scale factors look observable from noise, which they are not.
+            f_n = np.array([0.0, 0.0, self._gravity(lat, h)])
+        if not cfg.scale_factors:
+            w_b = f_b = None
+        elif static:
+            w_b = C_mean.T @ earth.earth_rate_enu(lat)
+            f_b = C_mean.T @ f_n
+        else:
+            w_b = (w_b_raw - np.array(self._bg)) / (1.0 + np.array(self._sg))
+            f_b = (f_b_raw - np.array(self._ba)) / (1.0 + np.array(self._sa))
+        F = self.model.system_matrix(
+            C_mean, f_n, v, lat, h, omega_ib_flu_rad_s=w_b, f_flu_m_s2=f_b, out=self._F
+        )
+        Qc = self.model.noise_density(C_mean)
+        if T <= 0.05:
+            Phi, Qd = em.discretize(F, Qc, T, order=2)
+        elif T <= 1.0:
+            Phi, Qd = em.discretize(F, Qc, T, order=3)
+        else:
+            Phi, Qd = em.van_loan(F, Qc, T)
+        self.ekf.predict(Phi, Qd)
+        self.stats.filter_steps += 1
+        self._C_prev_epoch = C_now
+        self._acc_dt = 0.0
+        self._acc_fn = [0.0, 0.0, 0.0]
+        self._acc_dtheta_raw = [0.0, 0.0, 0.0]
+        self._acc_dv_raw = [0.0, 0.0, 0.0]
+
+        if static and not self._was_static:
+            self._hold_lla = (lat, lon, h)
+        self._was_static = static
+        use_mag = mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9
+        if not (static or use_mag):
+            self._epoch_record = self._record(q, v)
+            return
+
+        n = self.model.n_states
+        state = ekf.CorrectedState(
+            q_enu_flu=q,
+            v_enu_m_s=v,
+            lat_rad=lat,
+            lon_rad=lon,
+            h_m=h,
+            gyro_bias_rad_s=np.array(self._bg),
+            accel_bias_m_s2=np.array(self._ba),
+            gyro_scale=np.array(self._sg),
+            accel_scale=np.array(self._sa),
+        )
+        changed = False
+
+        def apply(meas: aiding.Measurement) -> None:
+            nonlocal changed
+            if self.ekf.update(meas).accepted:
+                ekf.feed_back(self.ekf.x, state)
+                self.ekf.reset_state()
+                changed = True
+
+        if static:
+            # ZARU first: its noise is correlated with the process noise of the prediction
+            # just made (the same gyro samples), which only the first update can account for.
+            if cfg.zaru_when_static and T_acc > 0.0:
+                # Mean corrected rate over the interval (white noise ARW / sqrt(T)).
+                w_corr = (w_b_raw - state.gyro_bias_rad_s) / (1.0 + state.gyro_scale)
+                sigma = np.sqrt(self._gyro_white_var / T_acc + cfg.zaru_sigma_floor_rad_s**2)
+                cross = (
+                    self.model.gyro_noise_cross_covariance(F, C_mean, T_acc) if T_acc == T else None
+                )
+                apply(
+                    aiding.zero_angular_rate(
+                        w_corr,
+                        _dcm(state.q_enu_flu),
+                        state.lat_rad,
+                        sigma,
+                        n,
+                        cross_covariance=cross,
+                    )
+                )
+            if cfg.zupt_when_static:
+                apply(aiding.zero_velocity(state.v_enu_m_s, cfg.zupt_sigma_m_s, n))
+            if cfg.position_hold_when_static and self._hold_lla is not None:
+                apply(
+                    aiding.position_hold(
+                        self._local_offset(state, self._hold_lla),
+                        np.zeros(3),
+                        cfg.position_hold_sigma_m,
+                        n,
+                    )
+                )
+        if use_mag and mag is not None:
+            self._last_mag_stamp = stamp
+            self._pending_mag = None
+            try:
+                meas = aiding.magnetic_heading(
+                    np.array(mag), _dcm(state.q_enu_flu), cfg.declination_rad, cfg.mag_sigma_rad, n
+                )
+            except aiding.AidingError:
+                self.stats.mag_unusable += 1
+            else:
+                apply(meas)
+        if changed:
+            sd.set_state(state.q_enu_flu, state.v_enu_m_s, state.lat_rad, state.lon_rad, state.h_m)
+            self._bg = state.gyro_bias_rad_s.tolist()
+            self._ba = state.accel_bias_m_s2.tolist()
+            if cfg.scale_factors:
+                self._sg = state.gyro_scale.tolist()
+                self._sa = state.accel_scale.tolist()
+            self._C_prev_epoch = _dcm(state.q_enu_flu)
+        self._epoch_record = self._record(state.q_enu_flu, state.v_enu_m_s)
+
+    def _gravity(self, lat: float, h: float) -> float:
+        """Normal gravity, recomputed only when the position has moved (about 1e-9 relative)."""
+        lat_c, h_c, g = self._g_cache
+        if not (abs(lat - lat_c) < 1e-6 and abs(h - h_c) < 1e-2):
+            g = float(earth.gravity(lat, h))
+            self._g_cache = (lat, h, g)
+        return g
+
+    @staticmethod
+    def _local_offset(state: ekf.CorrectedState, ref: tuple[float, float, float]) -> FloatArray:
+        """ENU metres of the state from a nearby reference point (first order)."""
+        sl = math.sin(state.lat_rad)
+        w2 = 1.0 - earth.E2 * sl * sl
+        rn = earth.A / math.sqrt(w2)
+        rm = rn * (1.0 - earth.E2) / w2
+        return np.array(
+            [
+                (state.lon_rad - ref[1]) * (rn + state.h_m) * math.cos(state.lat_rad),
+                (state.lat_rad - ref[0]) * (rm + state.h_m),
+                state.h_m - ref[2],
+            ]
+        )
+
+    def _record(
+        self, q: FloatArray, v: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray, float]:
+        """What the output covariances need from a filter epoch (P is never modified in place)."""
+        dt = self._last_dt if self._last_dt > 0.0 else self._period
+        return (self.ekf.P, q, v, dt)
+
+    def _output_covariances(
+        self, records: list[tuple[FloatArray, FloatArray, FloatArray, float]]
+    ) -> tuple[FloatArray, FloatArray]:
+        """Pose (position, phi) and body-twist covariances of filter epochs, (K, 6, 6) each."""
+        P = np.stack([r[0] for r in records])
+        q = np.stack([r[1] for r in records])
+        v = np.stack([r[2] for r in records])
+        dt = np.array([r[3] for r in records])
+        k = P.shape[0]
+        idx = np.r_[0:3, 6:9]
+        pose = P[:, idx[:, None], idx[None, :]]
+        C_bn = np.swapaxes(quat_to_dcm(q), 1, 2)
+        # v_b = C_bn v has the error C_bn (dv - [v x] phi); omega_b the residual gyro bias.
+        J = np.zeros((k, 6, self.model.n_states))
+        J[:, 0:3, em.VEL] = C_bn
+        J[:, 0:3, em.ATT] = -C_bn @ skew(v)
+        J[:, 3, 9] = J[:, 4, 10] = J[:, 5, 11] = 1.0
+        twist = J @ P @ np.swapaxes(J, 1, 2)
+        white = self._gyro_white_var[None, :] / dt[:, None]
+        twist[:, 3:6, 3:6] += white[:, :, None] * np.eye(3)[None, :, :]
+        twist = 0.5 * (twist + np.swapaxes(twist, 1, 2))
+        return pose, twist
+
+    def _outputs(
+        self,
+        t: FloatArray,
+        rec_idx: list[int],
+        rec_state: list[FloatArray],
+        rec_w: list[list[float]],
+        rec_cov: list[int],
+        covs: list[tuple[FloatArray, FloatArray, FloatArray, float]],
+    ) -> NavOutput:
+        k = len(rec_idx)
+        states = np.array(rec_state, dtype=np.float64).reshape(k, 10)
+        q = states[:, 0:4]
+        v = states[:, 4:7]
+        lla = states[:, 7:10]
+        q_bn = quat_conjugate(q)
+        v_b = quat_rotate(q_bn, v)
+        w_in = earth.earth_rate_enu(lla[:, 0]) + earth.transport_rate_enu(lla[:, 0], lla[:, 2], v)
+        omega_b = np.array(rec_w, dtype=np.float64).reshape(k, 3) - quat_rotate(q_bn, w_in)
+        pose_stack, twist_stack = self._output_covariances(covs)
+        sel = np.array(rec_cov, dtype=np.intp)
+        return NavOutput(
+            stamp_s=t[np.array(rec_idx, dtype=np.intp)] if k else np.zeros(0),
+            q_enu_flu=q,
+            pos_enu_m=earth.lla_to_enu(lla, self.lla0) if k else np.zeros((0, 3)),
+            vel_enu_m_s=v,
+            vel_body_m_s=v_b,
+            omega_body_rad_s=omega_b,
+            pose_cov=pose_stack[sel],
+            twist_cov=twist_stack[sel],
+        )

@@ -1,0 +1,155 @@
+"""Navigation after alignment, as the strapdown node and `inalign replay` both run it.
+
+A :class:`NavigationSession` starts a :class:`~inalign_core.navigation.Navigator` from an
+:class:`~inalign_core.alignment.AlignmentResult` and feeds it raw samples: the calibration
+first, then (mode ``full``) a static detector tuned with the estimated gyro bias, whose
+decision on the newest window turns zero velocity and zero angular rate on while the unit
+is still; magnetometer heading in mode ``full`` too. Modes ``coarse`` and ``paper`` navigate
+unaided after alignment, as the paper did.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from inalign_core import earth
+from inalign_core.alignment import MODES, AlignmentResult, gravity_sigma
+from inalign_core.imu import Calibration, NoiseModel
+from inalign_core.navigation import NavConfig, Navigator, NavOutput
+from inalign_core.static_detector import GlrtConfig, StreamingStaticDetector
+from inalign_core.types import FloatArray
+
+
+class SessionError(ValueError):
+    """A navigation session that cannot start (failed alignment, bad configuration)."""
+
+
+@dataclass(frozen=True)
+class NavSessionConfig:
+    """Settings of navigation after alignment (the strapdown node's parameters, SI units)."""
+
+    mode: str = "full"
+    lat_rad: float = math.radians(45.0)
+    lon_rad: float = 0.0
+    h_m: float = 0.0
+    declination_rad: float = 0.0
+    use_mag: bool = True
+    filter_rate_hz: float = 100.0
+    detector_window_s: float = 0.2
+    detector_false_alarm: float = 1e-3
+    detector_margin: float = 1.0
+    zupt_sigma_m_s: float = 0.01
+    mag_sigma_rad: float = math.radians(3.0)
+    mag_rate_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise SessionError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+
+    def nav_config(self) -> NavConfig:
+        aided = self.mode == "full"
+        return NavConfig(
+            filter_rate_hz=self.filter_rate_hz,
+            zupt_when_static=aided,
+            zaru_when_static=aided,
+            position_hold_when_static=False,
+            mag_heading=aided and self.use_mag,
+            mag_rate_hz=self.mag_rate_hz,
+            declination_rad=self.declination_rad,
+            zupt_sigma_m_s=self.zupt_sigma_m_s,
+            mag_sigma_rad=self.mag_sigma_rad,
+        )
+
+
+class NavigationSession:
+    """Calibration, static detection and the Navigator on a stream of raw samples.
+
+    Parameters
+    ----------
+    result : a successful alignment (its attitude, biases and covariances start navigation;
+        samples stamped at or before its window end are ignored)
+    noise : the IMU noise model
+    calibration : applied to every sample first (None: identity)
+    config : NavSessionConfig
+    rate_hz : IMU rate (for the detector window); default: the alignment's estimate
+    """
+
+    def __init__(
+        self,
+        result: AlignmentResult,
+        noise: NoiseModel,
+        calibration: Calibration | None = None,
+        config: NavSessionConfig | None = None,
+        rate_hz: float | None = None,
+    ) -> None:
+        if not result.aligned:
+            raise SessionError(f"cannot navigate from a failed alignment: {result.reason}")
+        self.config = config if config is not None else NavSessionConfig()
+        self.calibration = calibration if calibration is not None else Calibration()
+        self.result = result
+        initial = result.nav_initial_state()
+        self.navigator = Navigator(initial, noise, self.config.nav_config())
+        self.start_s = initial.stamp_s
+        self._detector: StreamingStaticDetector | None = None
+        if self.config.mode == "full":
+            rate = rate_hz if rate_hz is not None else result.rate_hz
+            assert result.gyro_bias_rad_s is not None and result.gyro_bias_cov is not None
+            g = float(earth.gravity(initial.lat_rad, initial.h_m))
+            glrt = GlrtConfig.from_noise_model(
+                noise,
+                rate,
+                window_s=self.config.detector_window_s,
+                false_alarm=self.config.detector_false_alarm,
+                margin=self.config.detector_margin,
+                gravity_m_s2=g,
+                gravity_sigma_m_s2=gravity_sigma(noise, g),
+                gyro_bias_rad_s=result.gyro_bias_rad_s,
+                gyro_bias_sigma_rad_s=np.sqrt(np.diag(result.gyro_bias_cov)),
+            )
+            self._detector = StreamingStaticDetector(glrt)
+        self._last_stamp = self.start_s
+        self.static_samples = 0
+
+    def process(
+        self,
+        stamps_s: npt.ArrayLike,
+        gyro_rad_s: npt.ArrayLike,
+        accel_m_s2: npt.ArrayLike,
+        mag_t: npt.ArrayLike | None = None,
+    ) -> NavOutput:
+        """Navigate over raw samples; returns the outputs at the samples it used.
+
+        Samples at or before the last one used, and non-finite ones, never reach the filter
+        (the Navigator counts them in ``navigator.stats``).
+        """
+        t = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
+        n = t.shape[0]
+        w = self.calibration.apply_gyro(np.asarray(gyro_rad_s, dtype=np.float64).reshape(n, 3))
+        f = self.calibration.apply_accel(np.asarray(accel_m_s2, dtype=np.float64).reshape(n, 3))
+        m: FloatArray | None = None
+        if mag_t is not None:
+            m = np.asarray(mag_t, dtype=np.float64).reshape(n, 3).copy()
+            ok = np.all(np.isfinite(m), axis=1)
+            if np.any(ok):
+                m[ok] = self.calibration.apply_mag(m[ok])
+        static = None
+        if self._detector is not None:
+            # The detector only takes clean, increasing samples; others get no aiding.
+            fine = np.isfinite(t) & np.all(np.isfinite(w), axis=1) & np.all(np.isfinite(f), axis=1)
+            increasing = np.zeros(n, dtype=bool)
+            last = self._last_stamp
+            for k in np.flatnonzero(fine).tolist():
+                if t[k] > last:
+                    increasing[k] = True
+                    last = float(t[k])
+            self._last_stamp = last
+            static = np.zeros(n, dtype=bool)
+            if np.any(increasing):
+                update = self._detector.update(t[increasing], w[increasing], f[increasing])
+                static[increasing] = update.window_static
+            self.static_samples += int(np.count_nonzero(static))
+        return self.navigator.process(t, w, f, m, static)
