@@ -23,6 +23,9 @@ setup(
     description="MicroStrain 3DM-GX2 protocol, serial device, emulator and ROS 2 node",
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            "gx2_node = gx2_driver.node:main",
+            "gx2_emulator = gx2_driver.emulator:main",
+        ],
     },
 )

@@ -1,0 +1,360 @@
+"""gx2_node: the ROS 2 face of a 3DM-GX2, publishing what the serial device delivers."""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+from collections.abc import Sequence
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import try_shutdown
+from sensor_msgs.msg import Imu, MagneticField
+from std_srvs.srv import Trigger
+
+from gx2_driver import protocol as p
+from gx2_driver.device import Gx2ConfigError, Gx2Device, Gx2Error, Gx2Event, Gx2Sample
+
+RECORDS = {"C2": 0xC2, "C8": 0xC8, "CB": 0xCB, "CC": 0xCC, "D3": 0xD3}
+ORIENTATION_RECORDS = {0xC8, 0xCC}
+GYRO_BIAS_CAPTURE_S = 10.0
+
+# Defaults for a GX2-class unit (datasheet noise at 100 Hz, rounded up): REP-145 names.
+DEFAULT_STDDEV = {
+    "linear_acceleration_stddev": 0.02,  # m/s²
+    "angular_velocity_stddev": 0.006,  # rad/s
+    "magnetic_field_stddev": 2.0e-7,  # T
+    "orientation_stddev": 0.01,  # rad
+}
+
+
+def _descriptor(
+    description: str,
+    read_only: bool = False,
+    low: float | None = None,
+    high: float | None = None,
+) -> ParameterDescriptor:
+    descriptor = ParameterDescriptor(description=description, read_only=read_only)
+    if low is not None and high is not None:
+        descriptor.floating_point_range = [
+            FloatingPointRange(from_value=low, to_value=high, step=0.0)
+        ]
+    return descriptor
+
+
+def _stamp(message: Imu | MagneticField, stamp_s: float) -> None:
+    sec = math.floor(stamp_s)
+    nanosec = round((stamp_s - sec) * 1e9)
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    message.header.stamp.sec = int(sec)
+    message.header.stamp.nanosec = int(nanosec)
+
+
+class Gx2Node(Node):
+    """Streams one GX2 record type and publishes it as Imu / MagneticField messages."""
+
+    def __init__(self, **kwargs: object) -> None:
+        super().__init__("gx2_node", **kwargs)  # type: ignore[arg-type]
+        declare = self.declare_parameter
+        self.port = str(
+            declare("port", "/dev/ttyUSB0", _descriptor("serial device", read_only=True)).value
+        )
+        baudrate = int(
+            declare("baudrate", p.BAUDRATE, _descriptor("serial baud rate", read_only=True)).value
+        )
+        record_name = str(
+            declare(
+                "record",
+                "CB",
+                _descriptor(
+                    "streamed record: CB accel+rate+mag, C2 accel+rate, C8 accel+rate+orientation,"
+                    " CC accel+rate+mag+orientation, D3 delta angle+velocity+mag",
+                    read_only=True,
+                ),
+            ).value
+        ).upper()
+        rate_hz = float(
+            declare(
+                "rate_hz",
+                0.0,
+                _descriptor(
+                    "data rate to program into the device, Hz; 0 keeps the device's own",
+                    read_only=True,
+                    low=0.0,
+                    high=1000.0,
+                ),
+            ).value
+        )
+        self.frame_id = str(
+            declare("frame_id", "imu_link", _descriptor("frame of the IMU", read_only=True)).value
+        )
+        self.use_enu = bool(
+            declare(
+                "use_enu_frame",
+                True,
+                _descriptor(
+                    "true: REP-103 FLU body / ENU world; false: the device's FRD / NED axes in "
+                    "frame <frame_id>_ned",
+                    read_only=True,
+                ),
+            ).value
+        )
+        for name, default in DEFAULT_STDDEV.items():
+            declare(name, default, _descriptor(f"{name} (REP-145), SI units", low=0.0, high=1e3))
+        time_offset = float(
+            declare(
+                "time_offset",
+                0.0,
+                _descriptor("offset added to every stamp, s", low=-10.0, high=10.0),
+            ).value
+        )
+        source = str(
+            declare(
+                "timestamp_source",
+                "device",
+                _descriptor("device (timer through a drift filter) or host", read_only=True),
+            ).value
+        )
+        time_scale = float(
+            declare(
+                "device_time_scale",
+                1.0,
+                _descriptor(
+                    "device seconds per host second: 1 for a real unit (the emulator's --speed)",
+                    read_only=True,
+                    low=0.01,
+                    high=100.0,
+                ),
+            ).value
+        )
+        if record_name not in RECORDS:
+            raise Gx2ConfigError(
+                f"record {record_name!r} is not one of {', '.join(sorted(RECORDS))}"
+            )
+        if source not in ("device", "host"):
+            raise Gx2ConfigError(f"timestamp_source must be device or host, got {source!r}")
+        self.record = RECORDS[record_name]
+        if not self.use_enu:
+            self.frame_id = f"{self.frame_id}_ned"
+        self._accel_var = self._gyro_var = self._mag_var = self._orientation_var = 0.0
+        self._read_stddevs()
+        self.add_on_set_parameters_callback(self._on_parameters)
+
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+        )
+        self.pub_raw = self.create_publisher(Imu, "imu/data_raw", qos)
+        self.pub_mag = self.create_publisher(MagneticField, "imu/mag", qos)
+        self.pub_data = (
+            self.create_publisher(Imu, "imu/data", qos)
+            if self.record in ORIENTATION_RECORDS
+            else None
+        )
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._events_lock = threading.Lock()
+        self._last_event = ""
+        self._open_failures_logged = 0
+        self.device = Gx2Device(
+            self.port,
+            baudrate=baudrate,
+            record=self.record,
+            rate_hz=rate_hz if rate_hz > 0.0 else None,
+            time_offset=time_offset,
+            timestamp_source=source,  # type: ignore[arg-type]
+            use_enu_frame=self.use_enu,
+            on_sample=self._on_sample,
+            on_event=self._on_event,
+            time_scale=time_scale,
+        )
+        self.create_service(Trigger, "imu/capture_gyro_bias", self._capture_gyro_bias)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.device.start()
+
+    def _read_stddevs(self) -> None:
+        self._set_stddevs({n: float(self.get_parameter(n).value) for n in DEFAULT_STDDEV})
+
+    def _set_stddevs(self, stddev: dict[str, float]) -> None:
+        """Covariance diagonals of the published messages (REP-145 stddev parameters)."""
+        variance = {name: value**2 for name, value in stddev.items()}
+        self._accel_var = variance.get("linear_acceleration_stddev", self._accel_var)
+        self._gyro_var = variance.get("angular_velocity_stddev", self._gyro_var)
+        self._mag_var = variance.get("magnetic_field_stddev", self._mag_var)
+        self._orientation_var = variance.get("orientation_stddev", self._orientation_var)
+
+    def _on_parameters(self, parameters: Sequence[Parameter]) -> SetParametersResult:
+        stddev = {x.name: float(x.value) for x in parameters if x.name in DEFAULT_STDDEV}
+        self._set_stddevs(stddev)
+        for parameter in parameters:
+            if parameter.name == "time_offset":
+                self.device.time_offset = float(parameter.value)
+        return SetParametersResult(successful=True)
+
+    # ----------------------------------------------------------------- reader-thread side
+
+    def _on_sample(self, sample: Gx2Sample) -> None:
+        imu = Imu()
+        imu.header.frame_id = self.frame_id
+        _stamp(imu, sample.stamp)
+        a, w = sample.accel_m_s2, sample.gyro_rad_s
+        imu.linear_acceleration.x, imu.linear_acceleration.y, imu.linear_acceleration.z = (
+            float(a[0]),
+            float(a[1]),
+            float(a[2]),
+        )
+        imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (
+            float(w[0]),
+            float(w[1]),
+            float(w[2]),
+        )
+        for i in (0, 4, 8):
+            imu.linear_acceleration_covariance[i] = self._accel_var
+            imu.angular_velocity_covariance[i] = self._gyro_var
+        imu.orientation_covariance[0] = -1.0  # REP-145: no orientation in imu/data_raw
+        self.pub_raw.publish(imu)
+        if sample.mag_t is not None and not sample.mag_invalid:
+            mag = MagneticField()
+            mag.header = imu.header
+            m = sample.mag_t
+            mag.magnetic_field.x, mag.magnetic_field.y, mag.magnetic_field.z = (
+                float(m[0]),
+                float(m[1]),
+                float(m[2]),
+            )
+            for i in (0, 4, 8):
+                mag.magnetic_field_covariance[i] = self._mag_var
+            self.pub_mag.publish(mag)
+        if self.pub_data is not None and sample.orientation is not None:
+            q = sample.orientation
+            data = Imu()
+            data.header = imu.header
+            data.angular_velocity = imu.angular_velocity
+            data.angular_velocity_covariance = imu.angular_velocity_covariance
+            data.linear_acceleration = imu.linear_acceleration
+            data.linear_acceleration_covariance = imu.linear_acceleration_covariance
+            data.orientation.w, data.orientation.x = float(q[0]), float(q[1])
+            data.orientation.y, data.orientation.z = float(q[2]), float(q[3])
+            for i in (0, 4, 8):
+                data.orientation_covariance[i] = self._orientation_var
+            self.pub_data.publish(data)
+
+    def _on_event(self, event: Gx2Event) -> None:
+        with self._events_lock:
+            self._last_event = event.message
+        logger = self.get_logger()
+        if event.kind == "open_failed":
+            # One clear line at first, then a reminder every 30 attempts while it retries.
+            if self._open_failures_logged % 30 == 0:
+                logger.error(f"{event.message} (retrying)")
+            self._open_failures_logged += 1
+            return
+        if event.kind == "connected":
+            self._open_failures_logged = 0
+        if event.level == "error":
+            logger.error(event.message)
+        elif event.level == "warn":
+            logger.warning(event.message)
+        elif event.kind not in ("checksum_error",):
+            logger.info(event.message)
+
+    # -------------------------------------------------------------------- executor side
+
+    def _capture_gyro_bias(
+        self, _request: Trigger.Request, response: Trigger.Response
+    ) -> Trigger.Response:
+        try:
+            bias = self.device.capture_gyro_bias(GYRO_BIAS_CAPTURE_S)
+        except Gx2Error as error:
+            response.success = False
+            response.message = str(error)
+            return response
+        response.success = True
+        response.message = (
+            f"gyro bias [{bias[0]:.6e}, {bias[1]:.6e}, {bias[2]:.6e}] rad/s "
+            f"captured over {GYRO_BIAS_CAPTURE_S:g} s; the device subtracts it from now on"
+        )
+        return response
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        stats = self.device.stats
+        status = DiagnosticStatus()
+        status.name = f"{self.get_name()}: GX2 on {self.port}"
+        identity = stats.identity
+        status.hardware_id = identity.hardware_id if identity is not None else ""
+        if not stats.connected:
+            status.level = DiagnosticStatus.ERROR
+            status.message = stats.last_error or "not connected"
+        elif stats.expected_rate_hz > 0 and stats.rate_hz < 0.9 * stats.expected_rate_hz:
+            status.level = DiagnosticStatus.WARN
+            status.message = f"rate {stats.rate_hz:.1f} Hz below {stats.expected_rate_hz:.1f} Hz"
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = "streaming"
+        values = {
+            "record": f"0x{self.record:02X}",
+            "rate_hz": f"{stats.rate_hz:.2f}",
+            "expected_rate_hz": f"{stats.expected_rate_hz:.2f}",
+            "records": stats.records,
+            "samples": stats.samples,
+            "checksum_errors": stats.checksum_errors,
+            "resyncs": stats.resyncs,
+            "bytes_skipped": stats.bytes_skipped,
+            "reconnects": stats.reconnects,
+            "open_failures": stats.open_failures,
+            "stalls": stats.stalls,
+            "gaps": stats.gaps,
+            "missed_cycles": stats.missed_cycles,
+            "mag_invalid": stats.mag_invalid,
+            "invalid_samples": stats.invalid_samples,
+            "time_sync_offset_s": f"{stats.time_sync_offset_s:.6f}",
+            "time_resets": stats.time_resets,
+        }
+        if identity is not None:
+            values.update(
+                model=f"{identity.model_name} {identity.model_number}",
+                serial_number=identity.serial_number,
+                firmware=identity.firmware,
+            )
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        return status
+
+    def _publish_diagnostics(self) -> None:
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [self.diagnostic_status()]
+        self.pub_diag.publish(array)
+
+    def destroy_node(self) -> None:
+        self.device.stop()
+        super().destroy_node()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`ros2 run gx2_driver gx2_node`: runs until Ctrl-C, then stops the device cleanly."""
+    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    node: Gx2Node | None = None
+    try:
+        node = Gx2Node()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Gx2ConfigError as error:
+        print(f"gx2_node: {error}", file=sys.stderr)
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
