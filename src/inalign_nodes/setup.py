@@ -24,6 +24,12 @@ setup(
     description="ROS 2 nodes and the inalign command of inalign",
     license="Apache-2.0",
     entry_points={
-        "console_scripts": [],
+        "console_scripts": [
+            "inalign = inalign_nodes.cli:main",
+            "alignment_node = inalign_nodes.alignment_node:main",
+            "strapdown_node = inalign_nodes.strapdown_node:main",
+            "inalign_graph = inalign_nodes.graph:main",
+            "inalign_recorder = inalign_nodes.recorder:main",
+        ],
     },
 )

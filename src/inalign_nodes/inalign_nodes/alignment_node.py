@@ -1,0 +1,266 @@
+"""alignment_node: the Aligner of inalign_core on imu/data_raw + imu/mag, result latched.
+
+A thin adapter: each IMU message becomes one sample (its header stamp, its rates and specific
+force, the magnetometer sample attached to it by :class:`~inalign_nodes.node_support.MagPairing`)
+given to :meth:`inalign_core.alignment.Aligner.add`; everything numeric, including what is a
+bad sample and when alignment ends, happens there, as in `inalign replay`. The result goes out
+once on `alignment/result` (the Imu bundle of :mod:`inalign_nodes.conversions`) and
+`alignment/initial_pose`, reliable and transient-local so a later strapdown node still gets
+it. A failed alignment publishes nothing but an ERROR diagnostic with its reason, until
+`alignment/restart`.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, MagneticField
+from std_srvs.srv import Trigger
+
+from inalign_core.alignment import Aligner, AlignmentResult, AlignmentState, compass_heading_deg
+from inalign_core.rotation import quat_to_euler
+from inalign_nodes import params
+from inalign_nodes.conversions import (
+    alignment_row,
+    fill,
+    initial_pose_row,
+    stamp_parts,
+    stamp_seconds,
+)
+from inalign_nodes.node_support import (
+    LATCHED_QOS,
+    SENSOR_QOS,
+    MagPairing,
+    ParameterUpdates,
+    QosEvents,
+    declare_specs,
+    fmt,
+    fmt3,
+    run_nodes,
+    steady_timer,
+    xyz,
+)
+
+POSE_FRAME_ID = "odom"
+# No IMU message for this long (wall time) makes the diagnostics a warning.
+STALE_INPUT_S = 2.0
+
+
+def build_aligner(values: Mapping[str, Any]) -> Aligner:
+    """The Aligner of these parameter values (the same calls as `inalign replay`)."""
+    return Aligner(
+        params.aligner_config(values), params.noise_model(values), params.calibration(values)
+    )
+
+
+class AlignmentNode(Node):
+    """Runs one alignment over the IMU stream; see the module docstring."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("alignment_node", **kwargs)
+        values = declare_specs(self, params.ALIGNMENT_PARAMS)
+        self.aligner = build_aligner(values)
+        self.parameters = ParameterUpdates(
+            self,
+            params.ALIGNMENT_PARAMS,
+            values,
+            validate=lambda v: (params.aligner_config(v), params.noise_model(v)),
+            takes_effect="at the next alignment/restart",
+        )
+        self.frame_id = ""
+        self.mag = MagPairing()
+        self.imu_messages = 0
+        self.after_result = 0
+        self.restarts = 0
+        self._last_input = -math.inf
+        self.events = QosEvents(self)
+        pub_events = self.events.publisher()
+        self.pub_result = self.create_publisher(
+            Imu, "alignment/result", LATCHED_QOS, event_callbacks=pub_events
+        )
+        self.pub_pose = self.create_publisher(
+            PoseWithCovarianceStamped,
+            "alignment/initial_pose",
+            LATCHED_QOS,
+            event_callbacks=self.events.publisher(),
+        )
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # The magnetometer subscription first: see MagPairing.
+        self.create_subscription(
+            MagneticField,
+            "imu/mag",
+            self._on_mag,
+            SENSOR_QOS,
+            event_callbacks=self.events.subscription(),
+        )
+        self.create_subscription(
+            Imu,
+            "imu/data_raw",
+            self._on_imu,
+            SENSOR_QOS,
+            event_callbacks=self.events.subscription(),
+        )
+        self.create_service(Trigger, "alignment/restart", self._on_restart)
+        steady_timer(self, self.publish_diagnostics)
+        cfg = self.aligner.config
+        self.get_logger().info(
+            f"mode {cfg.mode}: waiting for {cfg.min_static_s:g} to {cfg.max_static_s:g} s of rest"
+        )
+
+    # ---------------------------------------------------------------------------- input
+
+    def _on_mag(self, message: MagneticField) -> None:
+        self.mag.add(stamp_seconds(message.header.stamp), xyz(message.magnetic_field))
+
+    def _on_imu(self, message: Imu) -> None:
+        self.imu_messages += 1
+        self._last_input = time.monotonic()
+        stamp = stamp_seconds(message.header.stamp)
+        mag = self.mag.take(stamp)
+        if self.aligner.result is not None:
+            # Done: the Aligner would keep every further sample as a leftover.
+            self.after_result += 1
+            return
+        self.frame_id = message.header.frame_id
+        result = self.aligner.add(
+            [stamp],
+            xyz(message.angular_velocity)[None, :],
+            xyz(message.linear_acceleration)[None, :],
+            mag[None, :],
+        )
+        if result is not None:
+            self._on_result(result)
+
+    def _on_result(self, result: AlignmentResult) -> None:
+        logger = self.get_logger()
+        if not result.aligned:
+            logger.error(f"alignment failed: {result.reason}")
+            self.publish_diagnostics()
+            return
+        assert result.window_end_s is not None
+        sec, nanosec = stamp_parts(result.window_end_s)
+        bundle = fill(Imu(), alignment_row(result))
+        bundle.header.stamp.sec, bundle.header.stamp.nanosec = sec, nanosec
+        bundle.header.frame_id = self.frame_id
+        pose = fill(PoseWithCovarianceStamped(), initial_pose_row(result))
+        pose.header.stamp.sec, pose.header.stamp.nanosec = sec, nanosec
+        pose.header.frame_id = POSE_FRAME_ID
+        self.pub_result.publish(bundle)
+        self.pub_pose.publish(pose)
+        doc = result.to_dict()
+        att: Any = doc["attitude"]
+        logger.info(
+            f"aligned ({result.reason}): roll {att['roll_deg']:.3f}°, pitch "
+            f"{att['pitch_deg']:.3f}°, yaw {att['yaw_deg']:.3f}° (heading "
+            f"{att['heading_deg']:.2f}°), stddev {fmt3(att['stddev_deg'], 3)}°"
+        )
+        self.publish_diagnostics()
+
+    def _on_restart(
+        self, _request: Trigger.Request, response: Trigger.Response
+    ) -> Trigger.Response:
+        try:
+            aligner = build_aligner(self.parameters.values)
+        except ValueError as error:
+            response.success = False
+            response.message = f"cannot restart: {error}"
+            return response
+        self.aligner = aligner
+        self.mag.clear()
+        self.after_result = 0
+        self.restarts += 1
+        response.success = True
+        response.message = "alignment restarted: waiting for rest"
+        self.get_logger().info(response.message)
+        self.publish_diagnostics()
+        return response
+
+    # ---------------------------------------------------------------------- diagnostics
+
+    @property
+    def state(self) -> AlignmentState:
+        return self.aligner.state
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """State, reason, counters of rejected samples, and the biases with their stddevs."""
+        aligner = self.aligner
+        counts = aligner.counts
+        result = aligner.result
+        status = DiagnosticStatus(name=f"{self.get_name()}: alignment", hardware_id=self.frame_id)
+        values: dict[str, object] = {
+            "state": aligner.state.value,
+            "reason": "" if result is None else result.reason,
+            "mode": aligner.config.mode,
+            "imu_messages": self.imu_messages,
+            "mag_messages": self.mag.received,
+            "mag_attached": self.mag.attached,
+            "samples": counts.received,
+            "samples_in_window": counts.in_window,
+            "mag_in_window": counts.mag_in_window,
+            "rejected_non_finite": counts.non_finite,
+            "rejected_out_of_range": counts.out_of_range,
+            "rejected_non_monotonic": counts.non_monotonic,
+            "gaps": counts.gaps,
+            "lost_messages": self.events.lost,
+            "ignored_after_result": self.after_result,
+            "restarts": self.restarts,
+            "rate_hz": fmt(aligner.rate_hz),
+        }
+        if result is not None and result.aligned:
+            values.update(_result_values(result))
+            status.level = DiagnosticStatus.OK
+            status.message = f"aligned: {result.reason}"
+        elif result is not None:
+            status.level = DiagnosticStatus.ERROR
+            status.message = f"failed: {result.reason}"
+        elif time.monotonic() - self._last_input > STALE_INPUT_S:
+            status.level = DiagnosticStatus.WARN
+            status.message = f"{aligner.state.value}: no samples on imu/data_raw"
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = aligner.state.value
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        return status
+
+    def publish_diagnostics(self) -> None:
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [self.diagnostic_status()]
+        self.pub_diag.publish(array)
+
+
+def _result_values(result: AlignmentResult) -> dict[str, object]:
+    assert result.q_enu_flu is not None and result.attitude_cov_rad2 is not None
+    assert result.gyro_bias_rad_s is not None and result.gyro_bias_cov is not None
+    assert result.accel_bias_m_s2 is not None and result.accel_bias_cov is not None
+    rpy = np.degrees(quat_to_euler(result.q_enu_flu))
+    return {
+        "window_start_s": f"{result.window_start_s:.6f}",
+        "window_end_s": f"{result.window_end_s:.6f}",
+        "roll_deg": fmt(float(rpy[0])),
+        "pitch_deg": fmt(float(rpy[1])),
+        "yaw_deg": fmt(float(rpy[2])),
+        "heading_deg": fmt(compass_heading_deg(float(rpy[2]))),
+        "attitude_stddev_deg": fmt3(np.degrees(np.sqrt(np.diag(result.attitude_cov_rad2)))),
+        "gyro_bias_rad_s": fmt3(result.gyro_bias_rad_s),
+        "gyro_bias_stddev_rad_s": fmt3(np.sqrt(np.diag(result.gyro_bias_cov))),
+        "accel_bias_m_s2": fmt3(result.accel_bias_m_s2),
+        "accel_bias_stddev_m_s2": fmt3(np.sqrt(np.diag(result.accel_bias_cov))),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`ros2 run inalign_nodes alignment_node`."""
+    return run_nodes("alignment_node", [AlignmentNode], argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,127 @@
+"""Vectorised CDR encoding and decoding of the fixed-layout messages inalign reads and writes.
+
+`sensor_msgs/Imu`, `MagneticField`, `geometry_msgs/PoseStamped`,
+`PoseWithCovarianceStamped` and `nav_msgs/Odometry` are, in little-endian CDR (XCDR1, the
+encoding rosbag2 stores): a 4-byte encapsulation header, the `std_msgs/Header` (stamp as
+int32 seconds and uint32 nanoseconds, the frame id as a uint32 length with the terminating
+NUL, then the bytes), for Odometry a second string (the child frame id, 4-byte aligned),
+then float64 values only, 8-byte aligned counted from after the encapsulation header. With
+the frame ids fixed, every message of a topic has the same length, so a block of messages is
+one numpy array. The tests check the bytes against rclpy's and rosbags' serialisers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from inalign_core.types import FloatArray
+
+_ENCAPSULATION_LE = b"\x00\x01\x00\x00"
+
+# Number of float64 values after the header (and child frame id) of each message type.
+DOUBLES = {
+    "sensor_msgs/msg/Imu": 37,  # orientation 4, cov 9, rate 3, cov 9, accel 3, cov 9
+    "sensor_msgs/msg/MagneticField": 12,  # field 3, cov 9
+    "geometry_msgs/msg/PoseStamped": 7,  # position 3, orientation 4 (x, y, z, w)
+    "geometry_msgs/msg/PoseWithCovarianceStamped": 43,  # pose 7, cov 36
+    "nav_msgs/msg/Odometry": 85,  # pose 7, cov 36, twist 6, cov 36
+}
+HAS_CHILD_FRAME = {"nav_msgs/msg/Odometry"}
+
+
+def _string(text: str, offset: int) -> tuple[bytes, int]:
+    """A CDR string at `offset` (after alignment to 4): its bytes and the offset past it."""
+    pad = (-offset) % 4
+    data = text.encode("utf-8") + b"\x00"
+    return b"\x00" * pad + len(data).to_bytes(4, "little") + data, offset + pad + 4 + len(data)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Byte layout of one message type with given frame ids."""
+
+    msgtype: str
+    prefix: bytes  # everything from the frame id's length to the first double, padding included
+    doubles: int
+
+    @property
+    def values_offset(self) -> int:
+        return 12 + len(self.prefix)
+
+    @property
+    def size(self) -> int:
+        return self.values_offset + 8 * self.doubles
+
+
+def layout(msgtype: str, frame_id: str, child_frame_id: str = "") -> Layout:
+    """The layout of `msgtype` messages whose header says `frame_id`."""
+    if msgtype not in DOUBLES:
+        raise KeyError(f"no fixed CDR layout for {msgtype}")
+    # Offsets count from after the 4-byte encapsulation header: the header's stamp is 0..8.
+    prefix, offset = _string(frame_id, 8)
+    if msgtype in HAS_CHILD_FRAME:
+        child, offset = _string(child_frame_id, offset)
+        prefix += child
+    pad = (-offset) % 8
+    return Layout(msgtype, prefix + b"\x00" * pad, DOUBLES[msgtype])
+
+
+def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+    """Serialise N messages: returns an (N, size) byte array, one message per row.
+
+    Parameters
+    ----------
+    lay : the message layout
+    stamps_s : (N,) header stamps, s (rounded to the nanosecond)
+    values : (N, lay.doubles) the float64 fields in message order
+    """
+    stamps = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
+    flat = np.asarray(values, dtype=np.float64).reshape(stamps.shape[0], lay.doubles)
+    total_ns = np.round(stamps * 1e9).astype(np.int64)
+    sec, nsec = np.divmod(total_ns, 1_000_000_000)
+    out = np.empty((stamps.shape[0], lay.size), dtype=np.uint8)
+    out[:, :4] = np.frombuffer(_ENCAPSULATION_LE, dtype=np.uint8)
+    out[:, 4:8] = sec.astype("<i4").view(np.uint8).reshape(-1, 4)
+    out[:, 8:12] = nsec.astype("<u4").view(np.uint8).reshape(-1, 4)
+    out[:, 12 : lay.values_offset] = np.frombuffer(lay.prefix, dtype=np.uint8)
+    out[:, lay.values_offset :] = flat.astype("<f8").view(np.uint8).reshape(stamps.shape[0], -1)
+    return out
+
+
+def decode(
+    msgtype: str, raws: Sequence[bytes | memoryview]
+) -> tuple[FloatArray, FloatArray, str] | None:
+    """Decode N messages of one layout: (stamps (N,) s, values (N, doubles), frame id).
+
+    Returns None when the messages do not share one little-endian layout of `msgtype` (the
+    caller then deserialises them one by one).
+    """
+    first = raws[0]
+    if len(first) < 16 or bytes(first[:4]) != _ENCAPSULATION_LE:
+        return None
+    length = int.from_bytes(first[12:16], "little")
+    frame_id = bytes(first[16 : 16 + length - 1]).decode("utf-8", "replace")
+    child = ""
+    if msgtype in HAS_CHILD_FRAME:
+        start = 16 + length + (-(12 + length)) % 4
+        child_length = int.from_bytes(first[start : start + 4], "little")
+        child = bytes(first[start + 4 : start + 3 + child_length]).decode("utf-8", "replace")
+    lay = layout(msgtype, frame_id, child)
+    size = lay.size
+    prefix = bytes(first[12 : lay.values_offset])
+    if len(first) != size or prefix != lay.prefix:
+        return None
+    for raw in raws:
+        if len(raw) != size or bytes(raw[12 : lay.values_offset]) != prefix:
+            return None
+        if bytes(raw[:4]) != _ENCAPSULATION_LE:
+            return None
+    data = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+    sec = np.ascontiguousarray(data[:, 4:8]).view("<i4")[:, 0].astype(np.float64)
+    nsec = np.ascontiguousarray(data[:, 8:12]).view("<u4")[:, 0].astype(np.float64)
+    values = np.ascontiguousarray(data[:, lay.values_offset :]).view("<f8")
+    return sec + nsec * 1e-9, values.astype(np.float64), frame_id

@@ -1,0 +1,119 @@
+"""The `inalign` command: one entry point for replay, allan, calibrate, simulate and report."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import NoReturn
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 1
+EXIT_ALIGNMENT_FAILED = 2
+EXIT_INTERRUPTED = 130
+
+
+class CliError(Exception):
+    """A problem the user can fix (bad file, missing topic, wrong option): one line, exit 1."""
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """Exception types whose message is meant for the user (imported lazily, cheap start)."""
+    from inalign_core.alignment import AlignerError
+    from inalign_core.imu import CalibrationError, NoiseModelError
+    from inalign_core.pipeline import SessionError
+    from inalign_core.simulate import SimulationError
+    from inalign_nodes.bagio import BagError
+    from inalign_nodes.params import ParameterFileError
+
+    return (
+        CliError,
+        BagError,
+        SimulationError,
+        CalibrationError,
+        NoiseModelError,
+        ParameterFileError,
+        AlignerError,
+        SessionError,
+    )
+
+
+@contextmanager
+def output_path(path: Path, overwrite: bool = False) -> Iterator[Path]:
+    """A temporary path beside `path` that becomes `path` only when the block succeeds.
+
+    Nothing half-written is ever left under the final name: on any error the temporary
+    file or directory is removed.
+    """
+    path = path.resolve()
+    if path.exists() and not overwrite:
+        raise CliError(f"{path} exists already (remove it or choose another output)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    target = staging / path.name
+    try:
+        yield target
+        if path.exists():
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
+        os.replace(target, path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+Command = Callable[[argparse.Namespace], int]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with exit status 1 for bad usage (2 means "alignment failed" here)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from inalign_nodes import allan_cmd, calibrate_cmd, replay, report_cmd, simulate_cmd
+
+    parser = _Parser(
+        prog="inalign",
+        description="Initial alignment and strapdown navigation for IMU recordings (rosbag2).",
+    )
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
+    for module in (replay, allan_cmd, calibrate_cmd, simulate_cmd, report_cmd):
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run one `inalign` command; user errors end in one line on stderr and exit status 1."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    errors = user_errors()
+    try:
+        run: Command = args.run
+        return run(args)
+    except errors as error:
+        print(f"inalign {args.command}: {error}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print(f"inalign {args.command}: interrupted, no output written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    # `python -m inalign_nodes.cli`: run the importable module, so exception types match
+    from inalign_nodes import cli
+
+    sys.exit(cli.main())

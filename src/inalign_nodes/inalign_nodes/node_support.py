@@ -1,0 +1,326 @@
+"""What the alignment and strapdown nodes share: parameters, QoS, magnetometer pairing, main().
+
+Parameters are declared from the specs of :mod:`inalign_nodes.params` (one descriptor per
+spec), so a node and `inalign replay --params FILE` read the same file into the same core
+objects. The magnetometer pairing rule is the bag reader's (:mod:`inalign_nodes.bagio`) for a
+stream in publishing order, made independent of how an executor interleaves the two
+subscriptions by deciding on stamps (see :class:`MagPairing`).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock
+from rclpy.clock_type import ClockType
+from rclpy.event_handler import (
+    PublisherEventCallbacks,
+    QoSMessageLostInfo,
+    QoSRequestedIncompatibleQoSInfo,
+    SubscriptionEventCallbacks,
+)
+from rclpy.exceptions import ParameterException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.timer import Timer
+from rclpy.utilities import try_shutdown
+
+from inalign_core.types import FloatArray
+from inalign_nodes.params import ParameterFileError, ParamSpec, check_value, resolve
+
+# Sensor streams: best effort (REP-2003 consumers) and deep enough that the filters, stalled
+# for seconds by a busy host, catch up without losing a sample (10 s at 100 Hz).
+SENSOR_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
+# alignment/result and alignment/initial_pose: the newest result reaches late joiners.
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+# Navigation outputs, like robot_localization's odometry/filtered.
+OUTPUT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+DIAGNOSTICS_PERIOD_S = 1.0
+NAN3 = np.full(3, np.nan)
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+
+
+def descriptor(spec: ParamSpec) -> ParameterDescriptor:
+    """The ROS descriptor of one parameter spec (range, choices, read-only)."""
+    d = ParameterDescriptor(description=spec.description, read_only=spec.read_only)
+    if spec.low is not None and spec.high is not None:
+        d.floating_point_range = [
+            FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high), step=0.0)
+        ]
+    constraints: list[str] = []
+    if spec.choices:
+        constraints.append(f"one of: {', '.join(spec.choices)}")
+    if isinstance(spec.default, list):
+        constraints.append(f"{len(spec.default)} numbers")
+        if spec.low is not None and spec.high is not None:
+            constraints.append(f"each in [{spec.low:g}, {spec.high:g}]")
+    d.additional_constraints = "; ".join(constraints)
+    return d
+
+
+def declare_specs(node: Node, specs: tuple[ParamSpec, ...]) -> dict[str, Any]:
+    """Declare every spec on ``node``; returns the values, checked as a parameter file is.
+
+    Raises
+    ------
+    rclpy.exceptions.ParameterException
+        A value of the wrong type or out of a scalar's range (rclpy's own checks).
+    ParameterFileError
+        A value the spec rejects (a choice, a list element out of range).
+    """
+    given: dict[str, Any] = {}
+    for spec in specs:
+        default = list(spec.default) if isinstance(spec.default, list) else spec.default
+        parameter = node.declare_parameter(spec.name, default, descriptor(spec))
+        given[spec.name] = _plain(parameter.value)
+    return resolve(specs, given, f"{node.get_name()} parameters")
+
+
+def _plain(value: Any) -> Any:
+    """A parameter value as the specs expect it (arrays as lists of float)."""
+    if isinstance(value, str | bool | int | float):
+        return value
+    return [float(v) for v in value]
+
+
+class ParameterUpdates:
+    """Checks parameter changes against the specs and keeps the accepted values.
+
+    ``validate`` gets the would-be values (all of them) and may raise ValueError to refuse a
+    combination (for instance ``coarse_s > min_static_s``). Accepted values land in
+    ``values``; the node reads them when it next builds its core objects.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        specs: tuple[ParamSpec, ...],
+        values: dict[str, Any],
+        validate: Callable[[Mapping[str, Any]], object],
+        takes_effect: str,
+    ) -> None:
+        self.node = node
+        self.values = values
+        self._specs = {s.name: s for s in specs}
+        self._validate = validate
+        self._takes_effect = takes_effect
+        node.add_on_set_parameters_callback(self._check)
+        node.add_post_set_parameters_callback(self._apply)
+
+    def _candidate(self, parameters: Sequence[Parameter]) -> dict[str, Any]:
+        values = dict(self.values)
+        for parameter in parameters:
+            spec = self._specs.get(parameter.name)
+            if spec is not None:
+                values[spec.name] = check_value(
+                    spec, _plain(parameter.value), f"{self.node.get_name()} parameters"
+                )
+        return values
+
+    def _check(self, parameters: Sequence[Parameter]) -> SetParametersResult:
+        try:
+            self._validate(self._candidate(parameters))
+        except ValueError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply(self, parameters: Sequence[Parameter]) -> None:
+        changed = [p.name for p in parameters if p.name in self._specs]
+        if not changed:
+            return
+        self.values.update(self._candidate(parameters))
+        self.node.get_logger().info(
+            f"parameter(s) {', '.join(changed)} changed: in effect {self._takes_effect}"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Magnetometer samples to IMU samples
+
+
+class MagPairing:
+    """Attaches each magnetometer sample to the first IMU sample stamped after it.
+
+    For a driver that publishes an IMU message and then the magnetometer message of the same
+    instant (gx2_node), this is the bag reader's rule over a recording in publishing order
+    ("a magnetometer message goes with the first IMU message recorded after it; a newer one
+    replaces a pending older one"). Deciding on stamps, not on which callback ran first,
+    makes the pairing independent of how the executor interleaves the two subscriptions,
+    provided a magnetometer message is taken before the IMU message published after it:
+    subscribe to the magnetometer first on a single-threaded executor (it serves ready
+    subscriptions in creation order, one message each per pass).
+    """
+
+    def __init__(self, limit: int = 256) -> None:
+        self._pending: deque[tuple[float, FloatArray]] = deque(maxlen=limit)
+        self.received = 0
+        self.attached = 0
+
+    def add(self, stamp_s: float, field_t: FloatArray) -> None:
+        """A magnetometer sample (stamp s, (3,) tesla) waiting for its IMU sample."""
+        self.received += 1
+        self._pending.append((stamp_s, field_t))
+
+    def take(self, imu_stamp_s: float) -> FloatArray:
+        """The (3,) field for an IMU sample: the newest pending one stamped before it, or NaN.
+
+        Pending samples stamped before the IMU sample are used up (the newest wins); those
+        stamped at or after it wait for a later IMU sample.
+        """
+        if not self._pending:
+            return NAN3
+        best: tuple[float, FloatArray] | None = None
+        later: list[tuple[float, FloatArray]] = []
+        for stamp, value in self._pending:
+            if stamp < imu_stamp_s:
+                if best is None or stamp >= best[0]:
+                    best = (stamp, value)
+            else:
+                later.append((stamp, value))
+        if best is None:
+            return NAN3
+        self._pending.clear()
+        self._pending.extend(later)
+        self.attached += 1
+        return best[1]
+
+    def clear(self) -> None:
+        self._pending.clear()
+
+
+# --------------------------------------------------------------------------------------------
+# Events, timers, main()
+
+
+class QosEvents:
+    """Event callbacks: one warning when a peer's QoS cannot connect; lost samples counted."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.incompatible = 0
+        self.lost = 0
+
+    def _incompatible(self, side: str, info: QoSRequestedIncompatibleQoSInfo) -> None:
+        self.incompatible += 1
+        self.node.get_logger().warning(
+            f"{side} (policy {info.last_policy_kind}, {info.total_count} so far): no connection"
+        )
+
+    def _lost(self, info: QoSMessageLostInfo) -> None:
+        self.lost += int(info.total_count_change)
+
+    def publisher(self) -> PublisherEventCallbacks:
+        return PublisherEventCallbacks(
+            incompatible_qos=lambda info: self._incompatible(
+                "a subscriber requests a QoS this publisher cannot offer", info
+            )
+        )
+
+    def subscription(self) -> SubscriptionEventCallbacks:
+        return SubscriptionEventCallbacks(
+            incompatible_qos=lambda info: self._incompatible(
+                "a publisher offers a QoS this subscription cannot accept", info
+            ),
+            message_lost=self._lost,
+        )
+
+
+def steady_timer(node: Node, callback: Callable[[], None]) -> Timer:
+    """The diagnostics timer: steady time, so it keeps going when a simulated clock stops."""
+    return node.create_timer(
+        DIAGNOSTICS_PERIOD_S, callback, clock=Clock(clock_type=ClockType.STEADY_TIME)
+    )
+
+
+def xyz(vector: Any) -> FloatArray:
+    """A geometry_msgs Vector3 as a (3,) array."""
+    return np.array([vector.x, vector.y, vector.z], dtype=np.float64)
+
+
+def fmt(value: float, digits: int = 6) -> str:
+    """A number for a diagnostics value ('nan' stays readable)."""
+    return f"{value:.{digits}g}" if math.isfinite(value) else str(value)
+
+
+def fmt3(values: Sequence[float] | FloatArray, digits: int = 6) -> str:
+    return "[" + ", ".join(fmt(float(v), digits) for v in values) + "]"
+
+
+CONFIG_ERRORS: tuple[type[BaseException], ...] = (
+    ParameterException,
+    ParameterFileError,
+    ValueError,
+)
+
+
+def spin(executor: Executor) -> None:
+    """Spin until Ctrl-C or shutdown.
+
+    On SIGINT rclpy shuts the context down while the executor may be taking a message; the
+    error that take then raises is part of stopping, not a failure (it is re-raised while
+    the context is still up).
+    """
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if executor.context.ok():
+            raise
+
+
+def run_nodes(
+    name: str, factories: Sequence[Callable[[], Node]], argv: Sequence[str] | None = None
+) -> int:
+    """`ros2 run` entry: create the nodes, spin until Ctrl-C, then shut down without a trace.
+
+    A configuration the nodes refuse (wrong parameter type or value, unreadable calibration)
+    ends in one line on stderr and exit status 1.
+    """
+    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    nodes: list[Node] = []
+    try:
+        try:
+            for factory in factories:
+                nodes.append(factory())
+        except CONFIG_ERRORS as error:
+            print(f"{name}: {error}", file=sys.stderr)
+            return 1
+        executor = SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        spin(executor)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in reversed(nodes):
+            node.destroy_node()
+        try_shutdown()
+    return 0

@@ -1,0 +1,319 @@
+"""The nodes' parameters, declared once: ROS descriptors, parameter files, core configurations.
+
+The alignment and strapdown nodes declare their parameters from the specs below, and
+`inalign replay --params FILE` reads the same ROS parameter file through the same specs and
+turns them into the same core objects (:func:`aligner_config`, :func:`noise_model`,
+:func:`nav_session_config`), so a replay runs with exactly the live graph's settings.
+Angles are in degrees and noise in the inertial convention (deg/√h, m/s/√h, deg/h, mg), as
+`inalign allan` writes them; the conversion to SI happens here, once.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from inalign_core.alignment import MODES, AlignerConfig
+from inalign_core.imu import Calibration, NoiseModel
+from inalign_core.pipeline import NavSessionConfig
+from inalign_nodes.calibration_io import read_calibration
+
+ALIGNMENT_NODE = "alignment_node"
+STRAPDOWN_NODE = "strapdown_node"
+
+
+class ParameterFileError(ValueError):
+    """A parameter file or value that cannot be used (names the file, key and problem)."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: name, default (its type is the parameter's type), range, text."""
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    read_only: bool = False
+
+
+_GX2 = NoiseModel.gx2()
+_DEG_H = 180.0 / math.pi * 3600.0
+
+
+def _triple(values: np.ndarray, scale: float = 1.0) -> list[float]:
+    return [float(v) * scale for v in values]
+
+
+# The filter's noise parameters, as written by `inalign allan` (per axis x, y, z of the IMU).
+NOISE_PARAMS = (
+    ParamSpec(
+        "gyro_arw_deg_sqrt_h",
+        _triple(_GX2.gyro_arw_rad_sqrt_s, 180.0 / math.pi * 60.0),
+        "gyro angle random walk, deg/sqrt(h)",
+        0.0,
+        1e3,
+    ),
+    ParamSpec(
+        "gyro_bias_instability_deg_h",
+        _triple(_GX2.gyro_bias_instability_rad_s, _DEG_H),
+        "gyro bias instability (Gauss-Markov sigma), deg/h",
+        0.0,
+        1e5,
+    ),
+    ParamSpec(
+        "gyro_bias_tau_s",
+        _triple(_GX2.gyro_bias_tau_s),
+        "gyro bias correlation time, s",
+        1e-3,
+        1e9,
+    ),
+    ParamSpec(
+        "gyro_bias_sigma_deg_s",
+        _triple(_GX2.gyro_bias_sigma_rad_s, 180.0 / math.pi),
+        "turn-on gyro bias uncertainty (prior), deg/s",
+        1e-9,
+        100.0,
+    ),
+    ParamSpec(
+        "accel_vrw_m_s_sqrt_h",
+        _triple(_GX2.accel_vrw_m_s_sqrt_s, 60.0),
+        "accelerometer velocity random walk, m/s/sqrt(h)",
+        0.0,
+        1e3,
+    ),
+    ParamSpec(
+        "accel_bias_instability_mg",
+        _triple(_GX2.accel_bias_instability_m_s2, 1e3 / 9.80665),
+        "accelerometer bias instability (Gauss-Markov sigma), mg",
+        0.0,
+        1e4,
+    ),
+    ParamSpec(
+        "accel_bias_tau_s",
+        _triple(_GX2.accel_bias_tau_s),
+        "accelerometer bias correlation time, s",
+        1e-3,
+        1e9,
+    ),
+    ParamSpec(
+        "accel_bias_sigma_mg",
+        _triple(_GX2.accel_bias_sigma_m_s2, 1e3 / 9.80665),
+        "turn-on accelerometer bias uncertainty (prior), mg",
+        1e-6,
+        1e4,
+    ),
+)
+
+COMMON_PARAMS = (
+    ParamSpec("mode", "full", "aiding: coarse, paper or full", choices=MODES),
+    ParamSpec("latitude_deg", 45.0, "latitude of the site, deg", -89.9, 89.9),
+    ParamSpec("longitude_deg", 0.0, "longitude of the site, deg", -180.0, 180.0),
+    ParamSpec("height_m", 0.0, "ellipsoidal height of the site, m", -1e4, 1e5),
+    ParamSpec("declination_deg", 0.0, "magnetic declination, east positive, deg", -180.0, 180.0),
+    ParamSpec("use_mag", True, "use the magnetometer for heading"),
+    ParamSpec(
+        "calibration_file", "", "sensor calibration YAML applied first ('' = none)", read_only=True
+    ),
+    ParamSpec("filter_rate_hz", 100.0, "EKF rate, Hz", 1.0, 1000.0),
+    ParamSpec("detector_window_s", 0.2, "static detector window, s", 0.01, 10.0),
+    ParamSpec("detector_false_alarm", 1e-3, "static detector false-alarm probability", 1e-12, 0.5),
+    ParamSpec("detector_margin", 1.0, "factor on the static detector threshold", 0.1, 1e3),
+    ParamSpec("detector_bias_sigmas", 2.0, "gyro-bias sigmas the detector tolerates", 0.0, 100.0),
+    ParamSpec("zupt_sigma_m_s", 0.01, "zero-velocity update sigma, m/s", 1e-6, 10.0),
+    ParamSpec("mag_sigma_deg", 3.0, "magnetometer heading sigma per update, deg", 0.01, 90.0),
+    ParamSpec("mag_rate_hz", 1.0, "magnetometer heading updates per second", 0.01, 100.0),
+    *NOISE_PARAMS,
+)
+
+ALIGNMENT_PARAMS = (
+    *COMMON_PARAMS,
+    ParamSpec("min_static_s", 10.0, "shortest static window that gives a result, s", 0.5, 3600.0),
+    ParamSpec("max_static_s", 60.0, "alignment ends when the window is this long, s", 0.5, 86400.0),
+    ParamSpec("coarse_s", 5.0, "seconds of rest the coarse alignment averages", 0.1, 3600.0),
+    ParamSpec("motion_gap_s", 0.25, "brief motion bridged inside a rest, s", 0.0, 10.0),
+    ParamSpec(
+        "max_gap_s", 0.2, "a longer step between stamps is a gap in the data, s", 0.001, 10.0
+    ),
+    ParamSpec(
+        "position_hold_sigma_m", 0.01, "position hold sigma during alignment, m", 1e-6, 100.0
+    ),
+    ParamSpec(
+        "mag_heading_bias_sigma_deg",
+        2.0,
+        "how far the magnetic reference itself may be off (calibration residual), deg",
+        0.0,
+        180.0,
+    ),
+)
+
+STRAPDOWN_PARAMS = (
+    *COMMON_PARAMS,
+    ParamSpec(
+        "mounting_rpy_deg",
+        [0.0, 0.0, 0.0],
+        "roll, pitch, yaw of imu_link in base_link (REP-103), deg",
+        -360.0,
+        360.0,
+    ),
+    ParamSpec("odom_frame_id", "odom", "frame of odometry/ins", read_only=True),
+    ParamSpec("base_frame_id", "base_link", "child frame of odometry/ins", read_only=True),
+    ParamSpec("buffer_s", 10.0, "IMU samples kept while waiting for a result, s", 0.1, 600.0),
+)
+
+
+def check_value(spec: ParamSpec, value: Any, where: str) -> Any:
+    """`value` converted to the spec's type and checked against its range and choices."""
+    default = spec.default
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ParameterFileError(f"{where}: {spec.name} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ParameterFileError(f"{where}: {spec.name} must be a number, got {value!r}")
+        values = [float(value)]
+    elif isinstance(default, list):
+        ok = isinstance(value, list) and len(value) == len(default)
+        if not ok or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            raise ParameterFileError(
+                f"{where}: {spec.name} must be a list of {len(default)} numbers, got {value!r}"
+            )
+        values = [float(v) for v in value]
+    else:
+        if not isinstance(value, str):
+            raise ParameterFileError(f"{where}: {spec.name} must be a string, got {value!r}")
+        if spec.choices and value not in spec.choices:
+            raise ParameterFileError(
+                f"{where}: {spec.name} must be one of {', '.join(spec.choices)}, got {value!r}"
+            )
+        return value
+    for v in values:
+        if not math.isfinite(v) or (
+            spec.low is not None and spec.high is not None and not spec.low <= v <= spec.high
+        ):
+            raise ParameterFileError(
+                f"{where}: {spec.name} = {v} is out of range [{spec.low}, {spec.high}]"
+            )
+    return values[0] if isinstance(default, float) else values
+
+
+def resolve(specs: tuple[ParamSpec, ...], given: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """Defaults overridden by `given`; unknown names and bad values are errors."""
+    by_name = {s.name: s for s in specs}
+    unknown = sorted(set(given) - set(by_name) - {"use_sim_time"})
+    if unknown:
+        raise ParameterFileError(f"{where}: unknown parameter(s) {', '.join(unknown)}")
+    values = {s.name: s.default for s in specs}
+    for name, value in given.items():
+        if name in by_name:
+            values[name] = check_value(by_name[name], value, where)
+    return values
+
+
+def load_parameter_file(path: str | Path) -> dict[str, dict[str, Any]]:
+    """The `ros__parameters` of each node in a ROS 2 parameter file, by node name.
+
+    Keys like `/alignment_node`, `/**` and namespaced `/ns/alignment_node` are understood;
+    `/**` applies to every node.
+    """
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as error:
+        raise ParameterFileError(f"{path}: cannot read ({error.strerror})") from None
+    except yaml.YAMLError as error:
+        raise ParameterFileError(f"{path}: not valid YAML ({error})") from None
+    if not isinstance(data, dict):
+        raise ParameterFileError(f"{path}: expected '<node>: ros__parameters: ...' mappings")
+    nodes: dict[str, dict[str, Any]] = {}
+    for key, body in data.items():
+        if not isinstance(body, dict) or not isinstance(body.get("ros__parameters"), dict):
+            raise ParameterFileError(f"{path}: {key} has no ros__parameters mapping")
+        name = "*" if str(key).endswith("/**") or key == "**" else str(key).rsplit("/", 1)[-1]
+        nodes.setdefault(name, {}).update(body["ros__parameters"])
+    return nodes
+
+
+def node_values(
+    nodes: Mapping[str, Mapping[str, Any]], node: str, specs: tuple[ParamSpec, ...], where: str
+) -> dict[str, Any]:
+    """The resolved values of one node from a loaded parameter file."""
+    given = {**nodes.get("*", {}), **nodes.get(node, {})}
+    return resolve(specs, given, f"{where} ({node})")
+
+
+def noise_model(values: Mapping[str, Any]) -> NoiseModel:
+    """The IMU noise model from the nodes' (conventional-unit) noise parameters."""
+    return NoiseModel.from_conventional_units(
+        gyro_arw_deg_sqrt_h=values["gyro_arw_deg_sqrt_h"],
+        gyro_bias_instability_deg_h=values["gyro_bias_instability_deg_h"],
+        gyro_bias_tau_s=values["gyro_bias_tau_s"],
+        accel_vrw_m_s_sqrt_h=values["accel_vrw_m_s_sqrt_h"],
+        accel_bias_instability_mg=values["accel_bias_instability_mg"],
+        accel_bias_tau_s=values["accel_bias_tau_s"],
+        gyro_bias_sigma_deg_h=[v * 3600.0 for v in values["gyro_bias_sigma_deg_s"]],
+        accel_bias_sigma_mg=values["accel_bias_sigma_mg"],
+    )
+
+
+def calibration(values: Mapping[str, Any], override: str | Path | None = None) -> Calibration:
+    """The calibration named by `calibration_file` (or `override`); identity when empty."""
+    name = str(override) if override else str(values.get("calibration_file", ""))
+    if not name:
+        return Calibration()
+    return read_calibration(name)
+
+
+def aligner_config(values: Mapping[str, Any]) -> AlignerConfig:
+    """The Aligner's configuration from the alignment node's parameters."""
+    return AlignerConfig(
+        mode=values["mode"],
+        min_static_s=values["min_static_s"],
+        max_static_s=values["max_static_s"],
+        coarse_s=values["coarse_s"],
+        lat_rad=math.radians(values["latitude_deg"]),
+        lon_rad=math.radians(values["longitude_deg"]),
+        h_m=values["height_m"],
+        declination_rad=math.radians(values["declination_deg"]),
+        use_mag=values["use_mag"],
+        detector_window_s=values["detector_window_s"],
+        detector_false_alarm=values["detector_false_alarm"],
+        detector_margin=values["detector_margin"],
+        detector_bias_sigmas=values["detector_bias_sigmas"],
+        motion_gap_s=values["motion_gap_s"],
+        max_gap_s=values["max_gap_s"],
+        filter_rate_hz=values["filter_rate_hz"],
+        zupt_sigma_m_s=values["zupt_sigma_m_s"],
+        position_hold_sigma_m=values["position_hold_sigma_m"],
+        mag_sigma_rad=math.radians(values["mag_sigma_deg"]),
+        mag_rate_hz=values["mag_rate_hz"],
+        mag_heading_bias_sigma_rad=math.radians(values["mag_heading_bias_sigma_deg"]),
+    )
+
+
+def nav_session_config(values: Mapping[str, Any]) -> NavSessionConfig:
+    """The navigation session's configuration from the strapdown node's parameters."""
+    return NavSessionConfig(
+        mode=values["mode"],
+        lat_rad=math.radians(values["latitude_deg"]),
+        lon_rad=math.radians(values["longitude_deg"]),
+        h_m=values["height_m"],
+        declination_rad=math.radians(values["declination_deg"]),
+        use_mag=values["use_mag"],
+        filter_rate_hz=values["filter_rate_hz"],
+        detector_window_s=values["detector_window_s"],
+        detector_false_alarm=values["detector_false_alarm"],
+        detector_margin=values["detector_margin"],
+        zupt_sigma_m_s=values["zupt_sigma_m_s"],
+        mag_sigma_rad=math.radians(values["mag_sigma_deg"]),
+        mag_rate_hz=values["mag_rate_hz"],
+    )

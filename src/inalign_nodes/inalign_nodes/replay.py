@@ -1,0 +1,316 @@
+"""`inalign replay BAG -o OUT`: the live graph's Aligner and navigation over a recording.
+
+The bag is streamed block by block (never loaded whole) through the same core objects the
+alignment and strapdown nodes run, configured from the same parameter file; what the live
+graph would publish goes to `OUT/bag/`, the result to `OUT/alignment.json`, the filter's
+estimates over the static window to `OUT/filter.npz` (:class:`FilterTrace`). Exit status: 0
+aligned, 2 alignment failed (alignment.json says why), 1 bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from inalign_core import error_model as em
+from inalign_core.alignment import Aligner, AlignmentResult
+from inalign_core.imu import Calibration
+from inalign_core.pipeline import NavigationSession
+from inalign_core.types import FloatArray
+from inalign_nodes import cdr, params
+from inalign_nodes.bagio import IMU_TYPE, BagWriter, ImuBagReader
+from inalign_nodes.cli import EXIT_ALIGNMENT_FAILED, CliError, output_path
+from inalign_nodes.conversions import (
+    alignment_row,
+    imu_data_rows,
+    initial_pose_row,
+    mounting_quaternion,
+    odometry_rows,
+)
+
+RESULT_TOPIC = "/alignment/result"
+POSE_TOPIC = "/alignment/initial_pose"
+ODOMETRY_TOPIC = "/odometry/ins"
+IMU_DATA_TOPIC = "/imu/data"
+POSE_COV_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+# Blocks this short while aligning give OUT/filter.npz one sample of the filter per block.
+ALIGNMENT_BLOCK = 100
+NAVIGATION_BLOCK = 8192
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="align and navigate over a rosbag2 recording",
+        description="Run the alignment and strapdown navigation of the live graph over a "
+        "rosbag2 recording (sqlite3 or mcap, compressed or not). Writes OUT/alignment.json and "
+        "OUT/bag/. Exit status 0 aligned, 2 alignment failed, 1 bad input.",
+    )
+    p.add_argument("bag", type=Path, metavar="BAG")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT")
+    p.add_argument("--params", type=Path, metavar="FILE", help="the nodes' parameter file")
+    p.add_argument("--calibration", type=Path, metavar="FILE", help="calibration YAML")
+    p.add_argument("--mode", choices=["coarse", "paper", "full"], help="override the mode")
+    p.add_argument("--imu-topic", default="/imu/data_raw", metavar="T")
+    p.add_argument("--mag-topic", default="/imu/mag", metavar="T")
+    p.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="OUT/bag")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
+    p.set_defaults(run=run)
+
+
+class Progress:
+    """A one-line progress bar on a terminal (nothing when stderr is not one)."""
+
+    def __init__(self, total_s: float, stream: TextIO = sys.stderr) -> None:
+        self.total_s = max(total_s, 1e-9)
+        self.stream = stream
+        self.enabled = stream.isatty()
+        self._shown = -1.0
+        self._start: float | None = None
+
+    def update(self, stamp_s: float) -> None:
+        if not self.enabled:
+            return
+        if self._start is None:
+            self._start = stamp_s
+        fraction = min(1.0, max(0.0, (stamp_s - self._start) / self.total_s))
+        if fraction - self._shown < 0.01 and fraction < 1.0:
+            return
+        self._shown = fraction
+        filled = int(fraction * 30)
+        self.stream.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {fraction * 100:5.1f} %")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+class Replay:
+    """One replay: configuration, the core objects, the output bag."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        nodes = params.load_parameter_file(args.params) if args.params else {}
+        where = str(args.params) if args.params else "defaults"
+        align = params.node_values(nodes, params.ALIGNMENT_NODE, params.ALIGNMENT_PARAMS, where)
+        nav = params.node_values(nodes, params.STRAPDOWN_NODE, params.STRAPDOWN_PARAMS, where)
+        if args.mode:
+            align["mode"] = nav["mode"] = args.mode
+        self.mode: str = align["mode"]
+        self.noise_align = params.noise_model(align)
+        self.noise_nav = params.noise_model(nav)
+        self.calibration: Calibration = params.calibration(align, args.calibration)
+        self.nav_calibration: Calibration = (
+            self.calibration if args.calibration else params.calibration(nav)
+        )
+        self.aligner = Aligner(params.aligner_config(align), self.noise_align, self.calibration)
+        self.nav_config = params.nav_session_config(nav)
+        self.q_base_imu = mounting_quaternion(nav["mounting_rpy_deg"])
+        self.odom_frame: str = nav["odom_frame_id"]
+        self.base_frame: str = nav["base_frame_id"]
+        self.session: NavigationSession | None = None
+        self.frame_id = "imu_link"
+        self.odometry_messages = 0
+
+    def open_writer(self, path: Path, storage: str) -> BagWriter:
+        writer = BagWriter(path, storage=storage)
+        writer.add_topic(RESULT_TOPIC, IMU_TYPE, latched=True)
+        writer.add_topic(POSE_TOPIC, POSE_COV_TYPE, latched=True)
+        writer.add_topic(ODOMETRY_TOPIC, ODOMETRY_TYPE)
+        writer.add_topic(IMU_DATA_TOPIC, IMU_TYPE)
+        return writer
+
+    def start_navigation(self, result: AlignmentResult, writer: BagWriter) -> None:
+        assert result.window_end_s is not None
+        stamp = result.window_end_s
+        result_row = alignment_row(result)[None, :]
+        writer.write_raw(
+            RESULT_TOPIC,
+            stamp,
+            cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), [stamp], result_row)[0].tobytes(),
+        )
+        pose = initial_pose_row(result)[None, :]
+        writer.write_raw(
+            POSE_TOPIC,
+            stamp,
+            cdr.encode(cdr.layout(POSE_COV_TYPE, self.odom_frame), [stamp], pose)[0].tobytes(),
+        )
+        self.session = NavigationSession(
+            result,
+            self.noise_nav,
+            self.nav_calibration,
+            self.nav_config,
+        )
+
+    def navigate(
+        self,
+        writer: BagWriter,
+        t: FloatArray,
+        w: FloatArray,
+        f: FloatArray,
+        m: FloatArray,
+    ) -> None:
+        session = self.session
+        assert session is not None
+        if t.shape[0] == 0:
+            return
+        out = session.process(t, w, f, m)
+        if len(out) == 0:
+            return
+        odom = odometry_rows(out, self.q_base_imu)
+        nav = session.navigator
+        index = np.searchsorted(t, out.stamp_s)
+        accel = session.calibration.apply_accel(f[index]) - nav.accel_bias_m_s2
+        accel_var = float(np.max(self.noise_nav.accel_vrw_m_s_sqrt_s) ** 2) * max(
+            self.aligner.rate_hz, 1.0
+        )
+        imu = imu_data_rows(out, accel, accel_var)
+        odom_block = cdr.encode(
+            cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
+        )
+        imu_block = cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu)
+        for k, stamp in enumerate(out.stamp_s.tolist()):
+            writer.write_raw(ODOMETRY_TOPIC, stamp, odom_block[k].tobytes())
+            writer.write_raw(IMU_DATA_TOPIC, stamp, imu_block[k].tobytes())
+        self.odometry_messages += len(out)
+
+
+class FilterTrace:
+    """The fine-alignment filter's estimates over the static window, for `OUT/filter.npz`.
+
+    Sampled after each block the Aligner takes: stamp (s), attitude ``q_enu_flu`` (4,), gyro
+    bias (rad/s) and accelerometer bias (m/s²) with their standard deviations, and the
+    attitude (phi, E N U) standard deviation in rad. Empty in mode coarse (no filter).
+    """
+
+    FIELDS = (
+        "stamp_s",
+        "q_enu_flu",
+        "gyro_bias_rad_s",
+        "gyro_bias_stddev_rad_s",
+        "accel_bias_m_s2",
+        "accel_bias_stddev_m_s2",
+        "attitude_stddev_rad",
+    )
+
+    def __init__(self) -> None:
+        self.rows: list[FloatArray] = []
+
+    def sample(self, aligner: Aligner) -> None:
+        nav = aligner._navigator
+        if nav is None or (self.rows and self.rows[-1][0] == nav.stamp_s):
+            return
+        sd = np.sqrt(np.diag(nav.ekf.P))
+        self.rows.append(
+            np.concatenate(
+                [
+                    [nav.stamp_s],
+                    nav.q_enu_flu,
+                    nav.gyro_bias_rad_s,
+                    sd[em.GYRO_BIAS],
+                    nav.accel_bias_m_s2,
+                    sd[em.ACCEL_BIAS],
+                    sd[em.ATT],
+                ]
+            )
+        )
+
+    def save(self, path: Path) -> None:
+        table = np.array(self.rows).reshape(-1, 20)
+        widths = (1, 4, 3, 3, 3, 3, 3)
+        edges = np.cumsum((0, *widths))
+        columns: dict[str, Any] = {
+            name: table[:, a] if w == 1 else table[:, a:b]
+            for name, w, a, b in zip(self.FIELDS, widths, edges[:-1], edges[1:], strict=True)
+        }
+        np.savez(path, **columns)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.ndarray | np.generic):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def run(args: argparse.Namespace) -> int:
+    replay = Replay(args)
+    started = time.perf_counter()
+    trace = FilterTrace()
+    with ImuBagReader(
+        args.bag, imu_topic=args.imu_topic, mag_topic=args.mag_topic, block_size=ALIGNMENT_BLOCK
+    ) as reader:
+        progress = Progress(reader.duration_s)
+        with output_path(args.output, overwrite=args.overwrite) as out_dir:
+            out_dir.mkdir()
+            with replay.open_writer(out_dir / "bag", args.storage) as writer:
+                result: AlignmentResult | None = None
+                for block in reader.blocks():
+                    if reader.counts.frame_ids:
+                        replay.frame_id = sorted(reader.counts.frame_ids)[0]
+                    progress.update(float(block.stamps[-1]))
+                    if result is None:
+                        result = replay.aligner.add(
+                            block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
+                        )
+                        trace.sample(replay.aligner)
+                        if result is not None:
+                            reader.block_size = NAVIGATION_BLOCK
+                        if result is not None and result.aligned:
+                            replay.start_navigation(result, writer)
+                            replay.navigate(writer, *replay.aligner.leftover())
+                    elif replay.session is not None:
+                        replay.navigate(
+                            writer, block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
+                        )
+                if result is None:
+                    result = replay.aligner.finish()
+                    trace.sample(replay.aligner)
+                    if result.aligned:
+                        replay.start_navigation(result, writer)
+                        replay.navigate(writer, *replay.aligner.leftover())
+                progress.close()
+                if reader.counts.imu == 0:
+                    raise CliError(f"{args.bag}: topic {args.imu_topic} has no messages")
+            if result.bad_input:
+                raise CliError(f"{args.bag}: {result.reason}")
+            document = result.to_dict()
+            counts = replay.aligner.counts
+            document["input"] = {
+                "bag": str(args.bag),
+                "imu_topic": args.imu_topic,
+                "mag_topic": args.mag_topic,
+                "imu_messages": reader.counts.imu,
+                "mag_messages": reader.counts.mag,
+                "skipped_non_finite": counts.non_finite,
+                "skipped_out_of_range": counts.out_of_range,
+                "skipped_non_monotonic": counts.non_monotonic,
+                "gaps": counts.gaps,
+            }
+            if replay.session is not None:
+                stats = replay.session.navigator.stats
+                document["navigation"] = {
+                    "samples": stats.samples,
+                    "skipped_non_finite": stats.non_finite,
+                    "skipped_non_monotonic": stats.non_monotonic,
+                    "gaps": stats.gaps,
+                    "odometry_messages": replay.odometry_messages,
+                }
+            text = json.dumps(document, indent=2, default=_json_default, allow_nan=False)
+            (out_dir / "alignment.json").write_text(text + "\n")
+            trace.save(out_dir / "filter.npz")
+    elapsed = time.perf_counter() - started
+    rate = reader.counts.imu / elapsed if elapsed > 0 else math.inf
+    print(
+        f"{result.status}: {result.reason}; {reader.counts.imu} samples in {elapsed:.1f} s "
+        f"({rate:,.0f} samples/s); wrote {args.output}/alignment.json and {args.output}/bag"
+    )
+    return 0 if result.aligned else EXIT_ALIGNMENT_FAILED

@@ -1,0 +1,383 @@
+"""strapdown_node: navigation from the latched alignment result, odometry/ins at the IMU rate.
+
+A thin adapter around :class:`inalign_core.pipeline.NavigationSession`. IMU samples (with the
+magnetometer sample attached as the alignment node does) are kept for ``buffer_s`` seconds.
+When an `alignment/result` arrives, a session starts from it and catches up on the buffered
+samples stamped after the result, then takes each new sample; every output becomes an
+`odometry/ins` message (pose of base_link in odom, twist in base_link) and an `imu/data`
+message. A newer result starts navigation again from it; `strapdown/reset`, or a stamp
+jumping back by more than a second (a looping bag), goes back to waiting for one.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry
+from rclpy.node import Node
+from sensor_msgs.msg import Imu, MagneticField
+from std_srvs.srv import Trigger
+
+from inalign_core.alignment import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S
+from inalign_core.imu import Calibration, NoiseModel
+from inalign_core.navigation import NavOutput
+from inalign_core.pipeline import NavigationSession, NavSessionConfig
+from inalign_core.types import FloatArray
+from inalign_nodes import params
+from inalign_nodes.conversions import (
+    fill,
+    imu_data_rows,
+    mounting_quaternion,
+    odometry_rows,
+    result_from_row,
+    row_of,
+    stamp_parts,
+    stamp_seconds,
+)
+from inalign_nodes.node_support import (
+    LATCHED_QOS,
+    OUTPUT_QOS,
+    SENSOR_QOS,
+    MagPairing,
+    ParameterUpdates,
+    QosEvents,
+    declare_specs,
+    fmt,
+    fmt3,
+    run_nodes,
+    steady_timer,
+    xyz,
+)
+
+WAITING = "waiting_for_alignment"
+NAVIGATING = "navigating"
+# A stamp this much older than the newest one is a restarted recording, not a late sample.
+JUMP_BACK_S = 1.0
+# The IMU rate is the median step of the first usable stamps, as the Aligner estimates it.
+RATE_SAMPLES = 21
+STALE_INPUT_S = 2.0
+
+Sample = tuple[float, FloatArray, FloatArray, FloatArray]
+
+
+class RateEstimate:
+    """The IMU rate from the first usable samples (finite, in range, stamps increasing)."""
+
+    def __init__(self) -> None:
+        self._stamps: list[float] = []
+        self.rate_hz: float | None = None
+
+    def add(self, stamp: float, gyro: FloatArray, accel: FloatArray) -> None:
+        if self.rate_hz is not None:
+            return
+        usable = (
+            bool(np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel)))
+            and bool(np.all(np.abs(accel) <= MAX_ACCEL_M_S2))
+            and bool(np.all(np.abs(gyro) <= MAX_GYRO_RAD_S))
+        )
+        if not usable or (self._stamps and not stamp > self._stamps[-1]):
+            return
+        self._stamps.append(stamp)
+        if len(self._stamps) == RATE_SAMPLES:
+            self.rate_hz = float(1.0 / np.median(np.diff(self._stamps)))
+
+
+class StrapdownNode(Node):
+    """Navigates from each alignment result; see the module docstring."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("strapdown_node", **kwargs)
+        values = declare_specs(self, params.STRAPDOWN_PARAMS)
+        self._configure(values)
+        self.parameters = ParameterUpdates(
+            self,
+            params.STRAPDOWN_PARAMS,
+            values,
+            validate=lambda v: (params.nav_session_config(v), params.noise_model(v)),
+            takes_effect="when navigation next starts",
+        )
+        self.odom_frame: str = values["odom_frame_id"]
+        self.base_frame: str = values["base_frame_id"]
+        self.frame_id = ""
+        self.mag = MagPairing()
+        self.buffer: deque[Sample] = deque()
+        self.rate = RateEstimate()
+        self.session: NavigationSession | None = None
+        self._pending: Imu | None = None
+        self._newest = -math.inf
+        self._last_input = -math.inf
+        self.imu_messages = 0
+        self.discarded_waiting = 0
+        self.results = 0
+        self.resets = 0
+        self.published = 0
+        self.last_pose_cov: FloatArray | None = None
+        self._growth: tuple[float, float] | None = None
+        self._growth_rate = math.nan
+        self._frame_warned = False
+        self.events = QosEvents(self)
+        self.pub_odom = self.create_publisher(
+            Odometry, "odometry/ins", OUTPUT_QOS, event_callbacks=self.events.publisher()
+        )
+        self.pub_imu = self.create_publisher(
+            Imu, "imu/data", OUTPUT_QOS, event_callbacks=self.events.publisher()
+        )
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # The magnetometer subscription first: see MagPairing.
+        self.create_subscription(
+            MagneticField,
+            "imu/mag",
+            self._on_mag,
+            SENSOR_QOS,
+            event_callbacks=self.events.subscription(),
+        )
+        self.create_subscription(
+            Imu,
+            "imu/data_raw",
+            self._on_imu,
+            SENSOR_QOS,
+            event_callbacks=self.events.subscription(),
+        )
+        self.create_subscription(
+            Imu,
+            "alignment/result",
+            self._on_result,
+            LATCHED_QOS,
+            event_callbacks=self.events.subscription(),
+        )
+        self.create_service(Trigger, "strapdown/reset", self._on_reset)
+        steady_timer(self, self.publish_diagnostics)
+
+    def _configure(self, values: Mapping[str, Any]) -> None:
+        """The core objects of these parameter values (the same calls as `inalign replay`)."""
+        self.noise: NoiseModel = params.noise_model(values)
+        self.calibration: Calibration = params.calibration(values)
+        self.config: NavSessionConfig = params.nav_session_config(values)
+        self.values = dict(values)
+        self.q_base_imu = mounting_quaternion(values["mounting_rpy_deg"])
+        self.buffer_s = float(values["buffer_s"])
+
+    @property
+    def state(self) -> str:
+        return NAVIGATING if self.session is not None else WAITING
+
+    # ---------------------------------------------------------------------------- input
+
+    def _on_mag(self, message: MagneticField) -> None:
+        self.mag.add(stamp_seconds(message.header.stamp), xyz(message.magnetic_field))
+
+    def _on_imu(self, message: Imu) -> None:
+        self.imu_messages += 1
+        self._last_input = time.monotonic()
+        stamp = stamp_seconds(message.header.stamp)
+        if stamp < self._newest - JUMP_BACK_S:
+            self.get_logger().warning(
+                f"stamp {stamp:.3f} s is {self._newest - stamp:.1f} s before the newest sample "
+                "(a restarted recording?): navigation reset, waiting for a new alignment result"
+            )
+            self._reset()
+        mag = self.mag.take(stamp)
+        gyro = xyz(message.angular_velocity)
+        accel = xyz(message.linear_acceleration)
+        self.frame_id = message.header.frame_id
+        self._newest = max(self._newest, stamp)
+        self.rate.add(stamp, gyro, accel)
+        self.buffer.append((stamp, gyro, accel, mag))
+        oldest = self._newest - self.buffer_s
+        while self.buffer and self.buffer[0][0] < oldest:
+            self.buffer.popleft()
+            if self.session is None:
+                self.discarded_waiting += 1
+        if self.session is not None:
+            self._navigate([(stamp, gyro, accel, mag)])
+        elif self._pending is not None and self.rate.rate_hz is not None:
+            self._start(self._pending)
+
+    def _on_result(self, message: Imu) -> None:
+        self.results += 1
+        row = row_of(message)
+        if not np.all(np.isfinite(row)):
+            self.get_logger().error("alignment/result with NaN or Inf fields: ignored")
+            return
+        frame = message.header.frame_id
+        if frame and self.frame_id and frame != self.frame_id and not self._frame_warned:
+            self.get_logger().warning(
+                f"alignment/result is for frame {frame!r}, the IMU samples are in {self.frame_id!r}"
+            )
+            self._frame_warned = True
+        if self.rate.rate_hz is None:
+            # The session's static detector needs the IMU rate: start with the samples.
+            self._pending = message
+            return
+        self._start(message)
+
+    def _start(self, message: Imu) -> None:
+        """A new session from an alignment result, caught up on the buffered samples."""
+        self._pending = None
+        self._configure(self.parameters.values)
+        v = self.values
+        stamp = stamp_seconds(message.header.stamp)
+        result = result_from_row(
+            row_of(message),
+            stamp,
+            v["mode"],
+            math.radians(v["latitude_deg"]),
+            math.radians(v["longitude_deg"]),
+            v["height_m"],
+            rate_hz=self.rate.rate_hz or 0.0,
+            declination_rad=math.radians(v["declination_deg"]),
+        )
+        try:
+            self.session = NavigationSession(result, self.noise, self.calibration, self.config)
+        except ValueError as error:
+            self.get_logger().error(f"cannot navigate from alignment/result: {error}")
+            self.session = None
+            return
+        self.last_pose_cov = None
+        self._growth = None
+        self._growth_rate = math.nan
+        later = [s for s in self.buffer if s[0] > stamp]
+        if self.buffer and self.buffer[0][0] > stamp:
+            self.get_logger().warning(
+                f"alignment/result ends {self.buffer[0][0] - stamp:.1f} s before the oldest "
+                "buffered sample: navigation starts across that gap"
+            )
+        self.get_logger().info(
+            f"navigating from the alignment at {stamp:.3f} s ({len(later)} buffered samples)"
+        )
+        if later:
+            self._navigate(later)
+
+    def _navigate(self, samples: Sequence[Sample]) -> None:
+        session = self.session
+        assert session is not None
+        t = np.array([s[0] for s in samples])
+        w = np.array([s[1] for s in samples])
+        f = np.array([s[2] for s in samples])
+        m = np.array([s[3] for s in samples])
+        # NaN/Inf samples go through the calibration before the Navigator drops them.
+        with np.errstate(invalid="ignore", over="ignore"):
+            out = session.process(t, w, f, m)
+        if len(out):
+            self._publish(out, t, f)
+
+    def _publish(self, out: NavOutput, t: FloatArray, f: FloatArray) -> None:
+        session = self.session
+        assert session is not None
+        odom = odometry_rows(out, self.q_base_imu)
+        index = np.searchsorted(t, out.stamp_s)
+        accel = session.calibration.apply_accel(f[index]) - session.navigator.accel_bias_m_s2
+        rate = self.rate.rate_hz or 1.0
+        accel_var = float(np.max(self.noise.accel_vrw_m_s_sqrt_s) ** 2) * max(rate, 1.0)
+        imu = imu_data_rows(out, accel, accel_var)
+        for k, stamp in enumerate(out.stamp_s.tolist()):
+            sec, nanosec = stamp_parts(stamp)
+            o = fill(Odometry(), odom[k])
+            o.header.stamp.sec, o.header.stamp.nanosec = sec, nanosec
+            o.header.frame_id = self.odom_frame
+            o.child_frame_id = self.base_frame
+            self.pub_odom.publish(o)
+            d = fill(Imu(), imu[k])
+            d.header.stamp.sec, d.header.stamp.nanosec = sec, nanosec
+            d.header.frame_id = self.frame_id
+            self.pub_imu.publish(d)
+        self.published += len(out)
+        self.last_pose_cov = out.pose_cov[-1]
+
+    def _reset(self) -> None:
+        self.session = None
+        self._pending = None
+        self.buffer.clear()
+        self.mag.clear()
+        self.rate = RateEstimate()
+        self._newest = -math.inf
+        self.resets += 1
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.session = None
+        self._pending = None
+        self.resets += 1
+        response.success = True
+        response.message = "navigation reset: waiting for a new alignment/result"
+        self.get_logger().info(response.message)
+        return response
+
+    # ---------------------------------------------------------------------- diagnostics
+
+    def diagnostic_status(self) -> DiagnosticStatus:
+        """State, covariance growth, samples and what was dropped."""
+        status = DiagnosticStatus(name=f"{self.get_name()}: navigation", hardware_id=self.frame_id)
+        values: dict[str, object] = {
+            "state": self.state,
+            "imu_messages": self.imu_messages,
+            "mag_messages": self.mag.received,
+            "mag_attached": self.mag.attached,
+            "lost_messages": self.events.lost,
+            "buffered_samples": len(self.buffer),
+            "discarded_while_waiting": self.discarded_waiting,
+            "results_received": self.results,
+            "resets": self.resets,
+            "odometry_messages": self.published,
+            "rate_hz": fmt(self.rate.rate_hz or math.nan),
+        }
+        session = self.session
+        if session is not None:
+            nav = session.navigator
+            stats = nav.stats
+            values.update(
+                navigation_start_s=f"{session.start_s:.6f}",
+                navigated_s=fmt(nav.stamp_s - session.start_s),
+                samples=stats.samples,
+                skipped_before_start=stats.before_start,
+                skipped_non_finite=stats.non_finite,
+                skipped_non_monotonic=stats.non_monotonic,
+                gaps=stats.gaps,
+                static_samples=session.static_samples,
+                gyro_bias_rad_s=fmt3(nav.gyro_bias_rad_s),
+                accel_bias_m_s2=fmt3(nav.accel_bias_m_s2),
+            )
+            if self.last_pose_cov is not None:
+                values.update(self._covariance_values(self.last_pose_cov, nav.stamp_s))
+        if time.monotonic() - self._last_input > STALE_INPUT_S:
+            status.level = DiagnosticStatus.WARN
+            status.message = f"{self.state}: no samples on imu/data_raw"
+        else:
+            status.level = DiagnosticStatus.OK
+            status.message = self.state
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+        return status
+
+    def _covariance_values(self, pose_cov: FloatArray, stamp_s: float) -> dict[str, object]:
+        sigma = np.sqrt(np.clip(np.diag(pose_cov), 0.0, None))
+        horizontal = float(math.hypot(sigma[0], sigma[1]))
+        if self._growth is not None and stamp_s > self._growth[0]:
+            self._growth_rate = (horizontal - self._growth[1]) / (stamp_s - self._growth[0])
+        self._growth = (stamp_s, horizontal)
+        return {
+            "position_stddev_m": fmt3(sigma[0:3]),
+            "horizontal_position_stddev_m": fmt(horizontal),
+            "horizontal_position_stddev_growth_m_s": fmt(self._growth_rate),
+            "attitude_stddev_deg": fmt3(np.degrees(sigma[3:6])),
+        }
+
+    def publish_diagnostics(self) -> None:
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status = [self.diagnostic_status()]
+        self.pub_diag.publish(array)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`ros2 run inalign_nodes strapdown_node`."""
+    return run_nodes("strapdown_node", [StrapdownNode], argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Block decoding of IMU bags agrees with rosbags' deserialiser; bad bags fail clearly."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from inalign_nodes.bagio import IMU_TYPE, MAG_TYPE, BagError, BagWriter, ImuBagReader, typestore
+
+SHARED_BROAD = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real" / "broad"
+
+
+def _imu(stamp: float, gyro: np.ndarray, accel: np.ndarray, frame_id: str = "imu_link") -> object:
+    types = typestore().types
+    sec = int(np.floor(stamp))
+    header = types["std_msgs/msg/Header"](
+        stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9)),
+        frame_id=frame_id,
+    )
+    vector = types["geometry_msgs/msg/Vector3"]
+    cov = np.zeros(9)
+    marker = cov.copy()
+    marker[0] = -1.0
+    return types[IMU_TYPE](
+        header=header,
+        orientation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        orientation_covariance=marker,
+        angular_velocity=vector(x=gyro[0], y=gyro[1], z=gyro[2]),
+        angular_velocity_covariance=cov,
+        linear_acceleration=vector(x=accel[0], y=accel[1], z=accel[2]),
+        linear_acceleration_covariance=cov,
+    )
+
+
+def _mag(stamp: float, field: np.ndarray) -> object:
+    types = typestore().types
+    sec = int(np.floor(stamp))
+    header = types["std_msgs/msg/Header"](
+        stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=round((stamp - sec) * 1e9)),
+        frame_id="imu_link",
+    )
+    vector = types["geometry_msgs/msg/Vector3"]
+    return types[MAG_TYPE](
+        header=header,
+        magnetic_field=vector(x=field[0], y=field[1], z=field[2]),
+        magnetic_field_covariance=np.zeros(9),
+    )
+
+
+def _write_bag(path: Path, n: int, storage: str, mag_every: int = 1) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    stamps = 1000.0 + np.arange(n) / 100.0
+    gyro = rng.normal(size=(n, 3))
+    accel = rng.normal(size=(n, 3)) + np.array([0.0, 0.0, 9.8])
+    mag = rng.normal(size=(n, 3)) * 1e-5
+    with BagWriter(path, storage=storage) as writer:
+        writer.add_topic("/imu/data_raw", IMU_TYPE)
+        writer.add_topic("/imu/mag", MAG_TYPE)
+        for i in range(n):
+            # a frame id change half-way forces the block decoder off its fast path
+            frame_id = "imu_link" if i < n // 2 else "imu_link_2"
+            writer.write("/imu/data_raw", stamps[i], _imu(stamps[i], gyro[i], accel[i], frame_id))
+            if i % mag_every == 0:
+                writer.write("/imu/mag", stamps[i], _mag(stamps[i], mag[i]))
+    return {"stamps": stamps, "gyro": gyro, "accel": accel, "mag": mag}
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_blocks_return_every_sample_with_its_magnetometer_reading(
+    tmp_path: Path, storage: str
+) -> None:
+    truth = _write_bag(tmp_path / "bag", 1000, storage, mag_every=3)
+    with ImuBagReader(tmp_path / "bag", block_size=256) as reader:
+        blocks = list(reader.blocks())
+        assert reader.counts.frame_ids == {"imu_link", "imu_link_2"}
+    stamps = np.concatenate([b.stamps for b in blocks])
+    np.testing.assert_allclose(stamps, truth["stamps"], atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(np.concatenate([b.gyro_rad_s for b in blocks]), truth["gyro"])
+    np.testing.assert_array_equal(np.concatenate([b.accel_m_s2 for b in blocks]), truth["accel"])
+    mag = np.concatenate([b.mag_t for b in blocks])
+    # each magnetometer sample rides on the IMU sample recorded after it
+    for i in range(0, 999, 3):
+        np.testing.assert_array_equal(mag[i + 1], truth["mag"][i])
+    assert np.isnan(mag[0]).all()
+    assert np.isnan(mag[2]).all()
+
+
+def test_block_decoder_agrees_with_rosbags_on_a_real_recording() -> None:
+    bag = SHARED_BROAD / "09_undisturbed_fast_rotation_with_breaks_B"
+    if not bag.exists():
+        pytest.skip(f"{bag} is absent (only development checkouts have ../shared)")
+    with ImuBagReader(bag, block_size=4096) as reader:
+        block = next(reader.blocks())
+    with AnyReader([bag], default_typestore=typestore()) as reader:
+        connection = next(c for c in reader.connections if c.topic == "/imu/data_raw")
+        for i, (_, _, raw) in enumerate(reader.messages(connections=[connection])):
+            if i >= 500:
+                break
+            msg = reader.deserialize(raw, IMU_TYPE)
+            w, a = msg.angular_velocity, msg.linear_acceleration
+            assert block.stamps[i] == pytest.approx(
+                msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, abs=1e-9
+            )
+            np.testing.assert_array_equal(block.gyro_rad_s[i], [w.x, w.y, w.z])
+            np.testing.assert_array_equal(block.accel_m_s2[i], [a.x, a.y, a.z])
+
+
+def test_missing_bag_is_one_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match="no such bag"):
+        ImuBagReader(tmp_path / "nothing")
+
+
+def test_a_directory_that_is_no_bag_is_one_clear_error(tmp_path: Path) -> None:
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "metadata.yaml").write_text("not: [a bag")
+    with pytest.raises(BagError, match="not a readable rosbag2"):
+        ImuBagReader(tmp_path / "junk")
+
+
+def test_missing_topic_names_the_topics_there_are(tmp_path: Path) -> None:
+    _write_bag(tmp_path / "bag", 10, "mcap")
+    with pytest.raises(BagError, match=r"no topic /imu/other \(topics: /imu/data_raw, /imu/mag\)"):
+        ImuBagReader(tmp_path / "bag", imu_topic="/imu/other")
+
+
+def test_topic_of_the_wrong_type_is_refused(tmp_path: Path) -> None:
+    _write_bag(tmp_path / "bag", 10, "mcap")
+    with pytest.raises(BagError, match="is sensor_msgs/msg/MagneticField, expected"):
+        ImuBagReader(tmp_path / "bag", imu_topic="/imu/mag")
+
+
+def test_truncated_storage_file_is_reported_as_corrupt(tmp_path: Path) -> None:
+    _write_bag(tmp_path / "bag", 3000, "mcap")
+    storage = next((tmp_path / "bag").glob("*.mcap"))
+    data = storage.read_bytes()
+    storage.write_bytes(data[: len(data) // 2])
+    with (
+        pytest.raises(BagError, match=r"corrupt|not a readable"),
+        ImuBagReader(tmp_path / "bag") as reader,
+    ):
+        for _ in reader.blocks():
+            pass
+
+
+def test_writer_refuses_to_overwrite_a_recording(tmp_path: Path) -> None:
+    _write_bag(tmp_path / "bag", 3, "mcap")
+    with pytest.raises(BagError, match="exists already"):
+        BagWriter(tmp_path / "bag")

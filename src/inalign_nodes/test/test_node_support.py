@@ -1,0 +1,120 @@
+"""Magnetometer pairing equals the bag reader's rule, whatever order the callbacks run in."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from inalign_nodes.bagio import IMU_TYPE, MAG_TYPE, BagWriter, ImuBagReader, typestore
+from inalign_nodes.node_support import MagPairing
+
+
+def _stream(n: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A driver's stream: IMU sample k, then (mostly) the magnetometer sample of the same stamp."""
+    rng = np.random.default_rng(seed)
+    stamps = 1000.0 + np.arange(n) / 100.0
+    fields = rng.normal(size=(n, 3)) * 1e-5
+    has_mag = rng.random(n) > 0.2
+    return stamps, fields, has_mag
+
+
+def _bag_pairing(tmp_path: Path, stamps: np.ndarray, fields: np.ndarray, has_mag: np.ndarray):
+    types = typestore().types
+    time_type, header_type = types["builtin_interfaces/msg/Time"], types["std_msgs/msg/Header"]
+    vector = types["geometry_msgs/msg/Vector3"]
+    zeros = np.zeros(9)
+    with BagWriter(tmp_path / "bag") as writer:
+        writer.add_topic("/imu/data_raw", IMU_TYPE)
+        writer.add_topic("/imu/mag", MAG_TYPE)
+        log = 0
+        for k, stamp in enumerate(stamps):
+            sec = int(stamp)
+            header = header_type(
+                stamp=time_type(sec=sec, nanosec=round((stamp - sec) * 1e9)), frame_id="imu"
+            )
+            imu = types[IMU_TYPE](
+                header=header,
+                orientation=types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                orientation_covariance=zeros,
+                angular_velocity=vector(x=0.0, y=0.0, z=0.0),
+                angular_velocity_covariance=zeros,
+                linear_acceleration=vector(x=0.0, y=0.0, z=9.8),
+                linear_acceleration_covariance=zeros,
+            )
+            log += 1
+            writer.write("/imu/data_raw", log * 1e-3, imu)
+            if has_mag[k]:
+                f = fields[k]
+                mag = types[MAG_TYPE](
+                    header=header,
+                    magnetic_field=vector(x=f[0], y=f[1], z=f[2]),
+                    magnetic_field_covariance=zeros,
+                )
+                log += 1
+                writer.write("/imu/mag", log * 1e-3, mag)
+    with ImuBagReader(tmp_path / "bag") as reader:
+        return np.concatenate([b.mag_t for b in reader.blocks()])
+
+
+def _live_pairing(
+    stamps: np.ndarray, fields: np.ndarray, has_mag: np.ndarray, mag_lead: list[int]
+) -> np.ndarray:
+    """MagPairing when the magnetometer callbacks run ``mag_lead[k]`` messages early.
+
+    The executor may take a backlog of magnetometer messages before the IMU messages
+    published between them (a magnetometer message is never taken after the IMU message
+    published after it: the subscription order guarantees that).
+    """
+    n = stamps.shape[0]
+    mags = [k for k in range(n) if has_mag[k]]
+    pairing = MagPairing()
+    out = np.empty((n, 3))
+    taken = 0
+    for k in range(n):
+        # Before IMU sample k, every magnetometer message of samples < k has been taken, and
+        # maybe some more (published later, taken early).
+        due = sum(1 for j in mags if j < k)
+        early = min(len(mags), due + mag_lead[k])
+        while taken < early:
+            j = mags[taken]
+            pairing.add(float(stamps[j]), fields[j])
+            taken += 1
+        out[k] = pairing.take(float(stamps[k]))
+    return out
+
+
+def test_pairing_in_publishing_order_is_the_bag_readers(tmp_path: Path) -> None:
+    stamps, fields, has_mag = _stream(300, seed=1)
+    live = _live_pairing(stamps, fields, has_mag, [0] * 300)
+    np.testing.assert_array_equal(live, _bag_pairing(tmp_path, stamps, fields, has_mag))
+    # The field of sample k goes to sample k + 1 (the first IMU message recorded after it).
+    assert np.isnan(live[0]).all()
+    k = int(np.flatnonzero(has_mag[:-1])[0])
+    np.testing.assert_array_equal(live[k + 1], fields[k])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.integers(min_value=0, max_value=5), min_size=120, max_size=120))
+def test_pairing_does_not_depend_on_how_far_magnetometer_callbacks_run_ahead(
+    lead: list[int],
+) -> None:
+    stamps, fields, has_mag = _stream(120, seed=2)
+    expected = _live_pairing(stamps, fields, has_mag, [0] * 120)
+    np.testing.assert_array_equal(_live_pairing(stamps, fields, has_mag, lead), expected)
+
+
+def test_a_field_goes_to_the_first_imu_sample_stamped_after_it_and_a_newer_one_wins() -> None:
+    pairing = MagPairing()
+    a, b, c = np.full(3, 1.0), np.full(3, 2.0), np.full(3, 3.0)
+    assert np.isnan(pairing.take(10.0)).all()
+    pairing.add(10.0, a)
+    pairing.add(10.5, b)
+    assert np.isnan(pairing.take(10.0)).all(), "not for the IMU sample of its own stamp"
+    np.testing.assert_array_equal(pairing.take(11.0), b)
+    assert np.isnan(pairing.take(12.0)).all(), "the older one was replaced, not kept"
+    pairing.add(13.0, c)
+    np.testing.assert_array_equal(pairing.take(13.5), c)
+    assert (pairing.received, pairing.attached) == (3, 2)

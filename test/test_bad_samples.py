@@ -1,0 +1,325 @@
+"""Bad samples reaching the nodes are counted and never used; alignment fails with a reason.
+
+Crafted messages go from a test publisher straight into alignment_node and strapdown_node
+(no driver): a seeded GX2-class unit at rest, with NaN/Inf, saturated readings, stamps going
+backwards, a gap, or no magnetometer at all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, MagneticField
+from std_srvs.srv import Trigger
+
+from inalign_core import simulate as sim
+from inalign_core.alignment import Aligner, AlignmentResult
+from inalign_nodes import params
+from inalign_nodes.alignment_node import AlignmentNode
+from inalign_nodes.conversions import alignment_row, fill, stamp_parts
+from inalign_nodes.node_support import LATCHED_QOS
+from inalign_nodes.strapdown_node import StrapdownNode
+
+ALIGNMENT = {"min_static_s": 2.0, "max_static_s": 3.0, "coarse_s": 1.0}
+T0 = 1_700_000_000.0
+
+
+@dataclass
+class Samples:
+    """IMU samples (stamps (N,), gyro (N, 3), accel (N, 3), mag (N, 3) with NaN = none)."""
+
+    t: np.ndarray
+    w: np.ndarray
+    f: np.ndarray
+    m: np.ndarray
+
+    def take(self, keep: np.ndarray) -> Samples:
+        return Samples(self.t[keep], self.w[keep], self.f[keep], self.m[keep])
+
+
+def _rest(duration_s: float = 5.0, seed: int = 3) -> Samples:
+    scenario = sim.make_scenario("static", duration_s=duration_s, t0_s=T0)
+    s = sim.simulate(scenario, "gx2", seed)
+    # The stamps as a message carries them (whole nanoseconds), as the nodes see them.
+    stamps = np.array([sec + nsec * 1e-9 for sec, nsec in map(stamp_parts, s.stamps)])
+    return Samples(stamps, s.gyro_rad_s, s.accel_m_s2, s.mag_t)
+
+
+def _consumed(samples: Samples) -> Samples:
+    """The samples as the nodes pair them: each IMU sample with the previous one's field."""
+    m = np.vstack([np.full((1, 3), np.nan), samples.m[:-1]])
+    return Samples(samples.t, samples.w, samples.f, m)
+
+
+def _reference(samples: Samples) -> AlignmentResult:
+    """The core Aligner over paired samples, one at a time as the node feeds it."""
+    values = params.resolve(params.ALIGNMENT_PARAMS, ALIGNMENT, "test")
+    aligner = Aligner(params.aligner_config(values), params.noise_model(values))
+    for k in range(samples.t.shape[0]):
+        result = aligner.add(
+            samples.t[k : k + 1], samples.w[k : k + 1], samples.f[k : k + 1], samples.m[k : k + 1]
+        )
+        if result is not None:
+            return result
+    return aligner.finish()
+
+
+class Harness:
+    """A context with the nodes under test, a feeding publisher and recording subscriptions."""
+
+    def __init__(self, *, strapdown: bool = False) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.alignment = AlignmentNode(
+            context=self.context,
+            parameter_overrides=[Parameter(k, value=v) for k, v in ALIGNMENT.items()],
+        )
+        self.nodes: list[Node] = [self.alignment]
+        self.strapdown: StrapdownNode | None = None
+        if strapdown:
+            self.strapdown = StrapdownNode(context=self.context)
+            self.nodes.append(self.strapdown)
+        self.feeder = rclpy.create_node("feeder", context=self.context)
+        self.nodes.append(self.feeder)
+        self.pub_imu = self.feeder.create_publisher(Imu, "imu/data_raw", 1000)
+        self.pub_mag = self.feeder.create_publisher(MagneticField, "imu/mag", 1000)
+        self.pub_result = self.feeder.create_publisher(Imu, "alignment/result", LATCHED_QOS)
+        self.results: list[Imu] = []
+        self.odometry: list[Odometry] = []
+        self.diagnostics: list[DiagnosticArray] = []
+        self.feeder.create_subscription(Imu, "alignment/result", self.results.append, LATCHED_QOS)
+        self.feeder.create_subscription(Odometry, "odometry/ins", self.odometry.append, 1000)
+        self.feeder.create_subscription(
+            DiagnosticArray, "/diagnostics", self.diagnostics.append, 50
+        )
+        self.executor = SingleThreadedExecutor(context=self.context)
+        for node in self.nodes:
+            self.executor.add_node(node)
+        self.spin_for(0.2)
+
+    def spin_until(self, done: Callable[[], bool], timeout_s: float = 10.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.01)
+        return done()
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.01)
+
+    def feed(self, samples: Samples, chunk: int = 50) -> None:
+        """Publish each IMU sample then its magnetometer sample, as gx2_node does."""
+        nodes = [n for n in (self.alignment, self.strapdown) if n is not None]
+        for start in range(0, samples.t.shape[0], chunk):
+            stop = min(start + chunk, samples.t.shape[0])
+            targets = [n.imu_messages + stop - start for n in nodes]
+            for k in range(start, stop):
+                imu = Imu()
+                imu.header.frame_id = "imu_link"
+                imu.header.stamp.sec, imu.header.stamp.nanosec = stamp_parts(samples.t[k])
+                imu.orientation_covariance[0] = -1.0
+                w, f = samples.w[k], samples.f[k]
+                imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = w
+                a = imu.linear_acceleration
+                a.x, a.y, a.z = f
+                self.pub_imu.publish(imu)
+                if np.all(np.isfinite(samples.m[k])):
+                    mag = MagneticField()
+                    mag.header = imu.header
+                    field = mag.magnetic_field
+                    field.x, field.y, field.z = samples.m[k]
+                    self.pub_mag.publish(mag)
+            reached = self.spin_until(
+                lambda targets=targets: all(
+                    n.imu_messages >= target for n, target in zip(nodes, targets, strict=True)
+                )
+            )
+            assert reached, "the nodes did not take the published samples"
+
+    def status(self, node: AlignmentNode | StrapdownNode) -> tuple[Any, dict[str, str]]:
+        """The node's newest published diagnostic status and its values."""
+        self.diagnostics.clear()
+        node.publish_diagnostics()
+        self.spin_until(lambda: bool(self.diagnostics))
+        status = self.diagnostics[-1].status[0]
+        return status, {kv.key: kv.value for kv in status.values}
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        for node in reversed(self.nodes):
+            node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def harness() -> Iterator[Harness]:
+    h = Harness()
+    yield h
+    h.close()
+
+
+@pytest.fixture
+def nav_harness() -> Iterator[Harness]:
+    h = Harness(strapdown=True)
+    yield h
+    h.close()
+
+
+def _assert_same_result(message: Imu, expected: AlignmentResult) -> None:
+    row = np.array(
+        [message.orientation.x, message.orientation.y, message.orientation.z, message.orientation.w]
+    )
+    np.testing.assert_array_equal(row, alignment_row(expected)[0:4])
+    stamp = (message.header.stamp.sec, message.header.stamp.nanosec)
+    assert stamp == stamp_parts(expected.window_end_s or 0.0)
+    np.testing.assert_array_equal(
+        [message.angular_velocity.x, message.angular_velocity.y, message.angular_velocity.z],
+        expected.gyro_bias_rad_s,
+    )
+
+
+def test_nan_inf_and_saturated_samples_are_counted_and_never_reach_the_filter(
+    harness: Harness,
+) -> None:
+    clean = _rest()
+    bad = clean.take(np.ones(clean.t.shape[0], dtype=bool))
+    bad.w = bad.w.copy()
+    bad.f = bad.f.copy()
+    spoilt = {50: ("w", np.nan), 120: ("f", np.inf), 200: ("w", -np.inf), 260: ("f", np.nan)}
+    saturated = {80: ("f", 500.0), 150: ("w", 100.0)}
+    for k, (which, value) in {**spoilt, **saturated}.items():
+        getattr(bad, which)[k, 1] = value
+    harness.feed(bad)
+    assert harness.spin_until(lambda: bool(harness.results))
+    _, values = harness.status(harness.alignment)
+    assert values["state"] == "aligned"
+    assert int(values["rejected_non_finite"]) == len(spoilt)
+    assert int(values["rejected_out_of_range"]) == len(saturated)
+    # The result is that of the stream without them: nothing of them was integrated.
+    keep = np.ones(clean.t.shape[0], dtype=bool)
+    keep[list({**spoilt, **saturated})] = False
+    _assert_same_result(harness.results[0], _reference(_consumed(clean).take(keep)))
+
+
+def test_stamps_going_backwards_are_counted_and_dropped(harness: Harness) -> None:
+    clean = _rest()
+    order = list(range(clean.t.shape[0]))
+    # Three stale samples re-sent late, and one duplicate of the sample just sent.
+    for at, old in ((100, 60), (180, 179), (181, 30)):
+        order.insert(order.index(at) + 1, old)
+    order.insert(order.index(250) + 1, 250)
+    harness.feed(clean.take(np.array(order)))
+    assert harness.spin_until(lambda: bool(harness.results))
+    _, values = harness.status(harness.alignment)
+    assert int(values["rejected_non_monotonic"]) == 4
+    assert int(values["gaps"]) == 0
+    _assert_same_result(harness.results[0], _reference(_consumed(clean)))
+
+
+def test_a_gap_in_the_data_fails_alignment_with_its_reason_and_publishes_nothing(
+    harness: Harness,
+) -> None:
+    clean = _rest()
+    keep = (clean.t < T0 + 1.5) | (clean.t > T0 + 2.5)  # one second lost after 1.5 s of rest
+    harness.feed(clean.take(keep))
+    status, values = harness.status(harness.alignment)
+    assert values["state"] == "failed"
+    assert status.level == DiagnosticStatus.ERROR
+    assert "gap in the data" in status.message and "at least 2 s needed" in status.message
+    assert int(values["gaps"]) == 1
+    harness.spin_for(0.2)
+    assert harness.results == [], "a failed alignment published a result"
+
+
+def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
+    harness: Harness,
+) -> None:
+    clean = _rest()
+    harness.feed(Samples(clean.t, clean.w, clean.f, np.full_like(clean.m, np.nan)))
+    status, values = harness.status(harness.alignment)
+    assert values["state"] == "failed"
+    assert status.level == DiagnosticStatus.ERROR
+    assert "no magnetometer samples" in status.message
+    assert values["mag_messages"] == "0"
+    harness.spin_for(0.2)
+    assert harness.results == []
+
+    # alignment/restart starts over; with the magnetometer back it aligns.
+    client = harness.feeder.create_client(Trigger, "alignment/restart")
+    future = client.call_async(Trigger.Request())
+    assert harness.spin_until(future.done)
+    assert future.result().success
+    _, values = harness.status(harness.alignment)
+    assert values["state"] == "waiting_for_rest" and values["samples"] == "0"
+    later = Samples(clean.t + 10.0, clean.w, clean.f, clean.m)
+    harness.feed(later)
+    assert harness.spin_until(lambda: bool(harness.results))
+
+
+def _result_message(result: AlignmentResult) -> Imu:
+    message = fill(Imu(), alignment_row(result))
+    message.header.frame_id = "imu_link"
+    message.header.stamp.sec, message.header.stamp.nanosec = stamp_parts(result.window_end_s or 0.0)
+    return message
+
+
+def test_strapdown_skips_bad_samples_and_resets_when_time_jumps_back(
+    nav_harness: Harness,
+) -> None:
+    h = nav_harness
+    rest = _rest(8.0)
+    h.feed(rest.take(rest.t < T0 + 4.0))
+    assert h.spin_until(lambda: bool(h.results)), "no alignment"
+    assert h.spin_until(lambda: bool(h.odometry)), "no navigation from the latched result"
+    h.spin_for(0.2)
+    strapdown = h.strapdown
+    assert strapdown is not None
+    later = rest.take(rest.t >= T0 + 4.0)
+    later.w = later.w.copy()
+    bad_stamps = later.t[[20, 70]]
+    later.w[20, 0] = np.nan
+    later.f[70, 2] = np.inf
+    h.odometry.clear()
+    h.feed(later)
+    h.spin_for(0.2)
+    _, values = h.status(strapdown)
+    assert values["state"] == "navigating"
+    assert int(values["skipped_non_finite"]) == 2
+    stamps = {m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for m in h.odometry}
+    assert len(h.odometry) == later.t.shape[0] - 2
+    assert not any(abs(s - b) < 1e-6 for s in stamps for b in bad_stamps)
+    for message in h.odometry:
+        p = message.pose.pose.position
+        assert np.isfinite([p.x, p.y, p.z]).all()
+
+    # A looping bag: the stamps start over, 8 s earlier. Navigation stops and waits.
+    h.odometry.clear()
+    h.feed(rest.take(rest.t < T0 + 1.0))
+    _, values = h.status(strapdown)
+    assert values["state"] == "waiting_for_alignment"
+    assert values["resets"] == "1"
+    assert h.odometry == []
+
+    # A new result (re-published) starts navigation again, from the buffered samples on.
+    result = dataclasses.replace(_reference(_consumed(rest)), window_end_s=T0 + 0.5)
+    h.pub_result.publish(_result_message(result))
+    assert h.spin_until(lambda: bool(h.odometry)), "no navigation from the new result"
+    client = h.feeder.create_client(Trigger, "strapdown/reset")
+    future = client.call_async(Trigger.Request())
+    assert h.spin_until(future.done) and future.result().success
+    _, values = h.status(strapdown)
+    assert values["state"] == "waiting_for_alignment"
