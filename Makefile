@@ -16,11 +16,12 @@ PACKAGE_FILES := $(shell find $(ROOT)/src -type f \( -name '*.py' -o -name 'pack
 	-o -name 'setup.cfg' -o -name '*.yaml' -o -name 'py.typed' \) -not -path '*/test/*' \
 	-not -path '*/__pycache__/*' | sort)
 
-.PHONY: help setup test lint typecheck pytest clean
+.PHONY: help setup test lint typecheck pytest bench clean
 
 help:
 	@echo "make setup   create .venv, install ros2_ws/requirements.txt, colcon build"
 	@echo "make test    setup, then ruff, mypy and pytest over src/*/test and test/"
+	@echo "make bench   setup, then the benchmarks: bench/results.md and bench/results.json"
 
 setup: $(VENV)/.installed $(WS)/install/.built
 
@@ -43,7 +44,8 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 	@touch $@
 
 lint: setup
-	@$(ACTIVATE) && cd $(ROOT) && ruff check src test conftest.py && ruff format --check --quiet src test conftest.py
+	@$(ACTIVATE) && cd $(ROOT) && ruff check src test bench conftest.py \
+		&& ruff format --check --quiet src test bench conftest.py
 
 typecheck: setup
 	@$(ACTIVATE) && cd $(ROOT) && mypy --no-error-summary src/inalign_core/inalign_core \
@@ -53,6 +55,9 @@ pytest: setup
 	@$(ACTIVATE) && cd $(ROOT) && python -m pytest -q -ra
 
 test: lint typecheck pytest
+
+bench: setup
+	@$(ACTIVATE) && cd $(ROOT) && python bench/run.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(WS)/build $(WS)/install $(WS)/log

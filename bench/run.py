@@ -1,0 +1,286 @@
+"""`make bench`: speed and memory of inalign, measured on this machine, written to bench/.
+
+Every figure is measured here in one run; results.md says how each was taken. Nothing in
+this file asserts a speed: it reports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import time
+import timeit
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+TMP = HERE / "tmp"
+
+
+def _machine() -> dict[str, str]:
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "date": datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        "cpu": cpu,
+        "cores": str(os.cpu_count()),
+        "python": platform.python_version(),
+        "system": f"{platform.system()} {platform.release()}",
+    }
+
+
+def _run(args: list[str]) -> tuple[float, float, str]:
+    """Wall time (s), peak RSS of the child (MiB) and stdout of a command."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    start = time.perf_counter()
+    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - start
+    if done.returncode not in (0, 2):
+        raise RuntimeError(f"{' '.join(args)} failed: {done.stderr.strip()}")
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    # ru_maxrss of children is the largest of them so far: run the small case first.
+    return wall, max(peak, before) / 1024.0, done.stdout
+
+
+def _simulated_bag(name: str, duration_s: float) -> Path:
+    bag = TMP / name
+    if not (bag / "metadata.yaml").exists():
+        shutil.rmtree(bag, ignore_errors=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "inalign_nodes.cli",
+                "simulate",
+                "static-pendulum",
+                "-o",
+                str(bag),
+                "--duration",
+                str(duration_s),
+                "--rest",
+                "60",
+                "--seed",
+                "1",
+            ],
+            check=True,
+            capture_output=True,
+        )
+    return bag
+
+
+def read_floor(bag: Path) -> tuple[float, int]:
+    """Seconds rosbags needs to read and deserialise the IMU and magnetometer topics."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    start = time.perf_counter()
+    n = 0
+    with AnyReader([bag], default_typestore=store) as reader:
+        wanted = [c for c in reader.connections if c.topic in ("/imu/data_raw", "/imu/mag")]
+        for connection, _, raw in reader.messages(connections=wanted):
+            reader.deserialize(raw, connection.msgtype)
+            n += connection.topic == "/imu/data_raw"
+    return time.perf_counter() - start, n
+
+
+def bench_replay(quick: bool) -> dict[str, Any]:
+    long_s = 600.0 if quick else 3600.0
+    short = _simulated_bag("static_pendulum_10min", 600.0)
+    long = _simulated_bag(f"static_pendulum_{int(long_s)}s", long_s)
+    floor_s, samples = read_floor(long)
+    out = {}
+    for name, bag in (("short", short), ("long", long)):
+        target = TMP / f"replay_{name}"
+        shutil.rmtree(target, ignore_errors=True)
+        wall, peak, _ = _run(
+            [sys.executable, "-m", "inalign_nodes.cli", "replay", str(bag), "-o", str(target)]
+        )
+        out[name] = (wall, peak)
+    wall = out["long"][0]
+    return {
+        "samples": samples,
+        "bag_s": long_s,
+        "floor_s": floor_s,
+        "floor_samples_per_s": samples / floor_s,
+        "replay_s": wall,
+        "replay_samples_per_s": samples / wall,
+        "ratio_to_floor": wall / floor_s,
+        "peak_rss_mib_10min": out["short"][1],
+        "peak_rss_mib_long": out["long"][1],
+    }
+
+
+def _per_call_us(func: Callable[[], object], number: int) -> float:
+    return min(timeit.repeat(func, number=number, repeat=3)) / number * 1e6
+
+
+def bench_core() -> dict[str, float]:
+    from inalign_core import aiding
+    from inalign_core.imu import NoiseModel
+    from inalign_core.navigation import NavConfig, Navigator, NavInitialState
+    from inalign_core.simulate import make_scenario, simulate
+    from inalign_core.strapdown import NavState, integrate_rates
+
+    sim = simulate(make_scenario("pendulum", duration_s=60.0), imu="gx2", seed=0)
+    n = len(sim.stamps)
+    q0 = sim.truth.q_enu_flu[0]
+    lat, lon, h = sim.truth.lat_rad[0], sim.truth.lon_rad[0], sim.truth.h_m[0]
+
+    start = NavState(q_enu_flu=q0, v_enu=np.zeros(3), lat_rad=lat, lon_rad=lon, h_m=h)
+
+    def strapdown() -> object:
+        return integrate_rates(start, sim.stamps, sim.gyro_rad_s, sim.accel_m_s2)
+
+    def navigator(rate: float) -> Callable[[], object]:
+        def run() -> object:
+            init = NavInitialState(
+                stamp_s=float(sim.stamps[0]),
+                q_enu_flu=q0,
+                lat_rad=lat,
+                lon_rad=lon,
+                h_m=h,
+                attitude_cov_rad2=1e-4,
+                gyro_bias_cov=1e-6,
+                accel_bias_cov=1e-3,
+            )
+            nav = Navigator(init, NoiseModel.gx2(), NavConfig(filter_rate_hz=rate))
+            return nav.process(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2)
+
+        return run
+
+    init = NavInitialState(
+        stamp_s=0.0,
+        q_enu_flu=q0,
+        lat_rad=lat,
+        lon_rad=lon,
+        h_m=h,
+        attitude_cov_rad2=1e-4,
+        gyro_bias_cov=1e-6,
+        accel_bias_cov=1e-3,
+    )
+    nav = Navigator(init, NoiseModel.gx2())
+    zupt = aiding.zero_velocity(np.zeros(3), 0.01)
+
+    def update() -> object:
+        result = nav.ekf.update(zupt)
+        nav.ekf.reset_state()
+        return result
+
+    return {
+        "strapdown_us_per_sample": _per_call_us(strapdown, 1) / n,
+        "navigator_100hz_us_per_sample": _per_call_us(navigator(100.0), 1) / n,
+        "navigator_10hz_us_per_sample": _per_call_us(navigator(10.0), 1) / n,
+        "zupt_update_us": _per_call_us(update, 2000),
+    }
+
+
+def bench_driver(seconds: float) -> list[dict[str, Any]]:
+    from gx2_driver import bench as driver_bench
+    from gx2_driver import protocol as p
+
+    rows = []
+    for record in (p.Command.ACCEL_RATE_MAG, p.Command.ACCEL_RATE):
+        for rate in (100.0, driver_bench.link_limited_rate(record)):
+            rows.append(driver_bench.measure(record, min(rate, 301.18), seconds))
+    return rows
+
+
+def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
+    lines = [
+        "# inalign benchmarks",
+        "",
+        f"{machine['date']}, {machine['cpu']}, {machine['cores']} cores, Python "
+        f"{machine['python']}, {machine['system']}. Made by `make bench` (bench/run.py).",
+        "",
+    ]
+    replay = results.get("replay")
+    if replay:
+        lines += [
+            "## Replay (full mode, simulated static-pendulum at 100 Hz)",
+            "",
+            "| figure | value | how |",
+            "|---|---|---|",
+            f"| samples | {replay['samples']:,} | {replay['bag_s']:.0f} s of 100 Hz data |",
+            f"| read-only floor | {replay['floor_s']:.1f} s ({replay['floor_samples_per_s']:,.0f}"
+            " samples/s) | rosbags AnyReader reads and deserialises /imu/data_raw + /imu/mag |",
+            f"| replay | {replay['replay_s']:.1f} s ({replay['replay_samples_per_s']:,.0f}"
+            " samples/s) | `inalign replay BAG -o OUT` wall time, start-up included |",
+            f"| ratio to floor | {replay['ratio_to_floor']:.2f} | replay / floor (target <= 2) |",
+            f"| peak memory, 10 min bag | {replay['peak_rss_mib_10min']:.0f} MiB | ru_maxrss |",
+            f"| peak memory, long bag | {replay['peak_rss_mib_long']:.0f} MiB | ru_maxrss |",
+            "",
+        ]
+    core = results.get("core")
+    if core:
+        lines += [
+            "## Core cost per sample (60 s simulated pendulum, 100 Hz)",
+            "",
+            "| figure | µs |",
+            "|---|---|",
+            f"| strapdown (`integrate_rates`) per sample | {core['strapdown_us_per_sample']:.1f} |",
+            "| Navigator, covariance at 100 Hz, per sample | "
+            f"{core['navigator_100hz_us_per_sample']:.1f} |",
+            "| Navigator, covariance at 10 Hz, per sample | "
+            f"{core['navigator_10hz_us_per_sample']:.1f} |",
+            f"| one zero-velocity update (gated Joseph form) | {core['zupt_update_us']:.1f} |",
+            "",
+        ]
+    driver = results.get("driver")
+    if driver:
+        lines += [
+            "## Driver over a pseudo-terminal (emulator at 115200 baud)",
+            "",
+            "| record | rate Hz | link use | written | lost | latency median ms | p99 ms |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for row in driver:
+            lines.append(
+                f"| 0x{row['record']:02X} | {row['rate_hz']:.2f} | {row['link_use'] * 100:.0f} % "
+                f"| {row['written']} | {row['lost']} | {row['latency_median_ms']:.2f} | "
+                f"{row['latency_p99_ms']:.2f} |"
+            )
+        lines.append(
+            "\nLatency: from the return of the emulator's write of a record's last byte to the "
+            "driver's sample callback."
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="10 min replay instead of 1 h")
+    parser.add_argument("--driver-seconds", type=float, default=10.0)
+    args = parser.parse_args()
+    TMP.mkdir(parents=True, exist_ok=True)
+    machine = _machine()
+    results: dict[str, Any] = {"machine": machine}
+    results["core"] = bench_core()
+    results["driver"] = bench_driver(args.driver_seconds)
+    results["replay"] = bench_replay(args.quick)
+    text = _markdown(machine, results)
+    (HERE / "results.md").write_text(text)
+    (HERE / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    print(text)
+    print(f"written: {HERE / 'results.md'}, {HERE / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
