@@ -93,7 +93,7 @@ class AlignerConfig:
     use_mag : use the magnetometer for heading (False: yaw is unknown, 0 with σ = 180°)
     detector_window_s, detector_false_alarm, detector_margin, detector_bias_sigmas : the
         GLRT detector (see :meth:`GlrtConfig.from_noise_model`)
-    motion_gap_s : non-quiet windows shorter than this inside a rest are bridged, s
+    motion_gap_s : a disturbance shorter than this inside a rest is bridged, s
     max_gap_s : a stamp step longer than this is a gap in the data, s
     filter_rate_hz : EKF rate, Hz
     zupt_sigma_m_s, position_hold_sigma_m, mag_sigma_rad, mag_rate_hz : the aiding
@@ -531,7 +531,9 @@ class Aligner:
             return
         if self._quiet_lost_at is None:
             self._quiet_lost_at = t
-        if t - self._quiet_lost_at > self.config.motion_gap_s:
+        # A window is quiet only if all its samples are: a disturbance of d seconds makes
+        # d + W non-quiet windows, so the bridge covers motion_gap_s plus one window.
+        if t - self._quiet_lost_at > self.config.motion_gap_s + self.config.detector_window_s:
             self._end_window(f"motion detected at {self._quiet_lost_at:.3f} s")
             if self.result is not None:
                 self._leftover.extend(self._lag)

@@ -1,0 +1,66 @@
+"""Real data: full-mode alignment on the three BROAD trials against their optical truth.
+
+The user's workflow: `inalign allan` on the first 30 s of rest of one trial gives the noise
+parameters of that IMU (a myon aktos-t, not a GX2), `inalign replay --params` aligns every
+trial with them. Roll and pitch at the end of the initial rest are compared with the optical
+truth, the gyro bias with the mean rate over the window. Data: Laidig, Caruso, Cereatti,
+Seel, "BROAD — A Benchmark for Robust Inertial Orientation Estimation", Data 6(7), 2021,
+doi:10.3390/data6070072 (CC BY 4.0).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from support import shared_data
+
+from inalign_core.rotation import quat_conjugate, quat_from_xyzw, quat_multiply, quat_to_rotvec
+from inalign_nodes import cli
+from inalign_nodes.bagio import ImuBagReader
+
+TRIALS = (
+    "05_undisturbed_slow_rotation_with_breaks_B",
+    "09_undisturbed_fast_rotation_with_breaks_B",
+    "14_undisturbed_slow_translation_with_breaks_B",
+)
+BERLIN_LATITUDE_DEG = 52.5
+
+
+@pytest.fixture(scope="module")
+def params(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bag = shared_data("real", "broad", TRIALS[0])
+    out = tmp_path_factory.mktemp("allan") / "allan"
+    assert cli.main(["allan", str(bag), "-o", str(out), "--max-duration", "30"]) == 0
+    nodes = yaml.safe_load((out / "noise.yaml").read_text())
+    for node in nodes.values():
+        node["ros__parameters"]["latitude_deg"] = BERLIN_LATITUDE_DEG
+    path = out / "broad.yaml"
+    path.write_text(yaml.safe_dump(nodes))
+    return path
+
+
+@pytest.mark.parametrize("trial", TRIALS)
+def test_full_mode_levels_within_half_a_degree_and_finds_the_gyro_bias(
+    trial: str, params: Path, tmp_path: Path
+) -> None:
+    bag = shared_data("real", "broad", trial)
+    out = tmp_path / "out"
+    assert cli.main(["replay", str(bag), "-o", str(out), "--params", str(params)]) == 0
+    doc = json.loads((out / "alignment.json").read_text())
+    assert doc["status"] == "aligned" and doc["mode"] == "full"
+    start, end = doc["static_window"]["start"], doc["static_window"]["end"]
+    assert end - start > 20.0, doc["reason"]
+    with ImuBagReader(bag) as reader:
+        truth = min(reader.poses(), key=lambda pose: abs(pose[0] - end))
+        assert abs(truth[0] - end) < 0.05
+        rates = [b.gyro_rad_s[(b.stamps >= start) & (b.stamps <= end)] for b in reader.blocks()]
+    estimate = quat_from_xyzw(doc["attitude"]["quaternion_xyzw"])
+    error = np.degrees(quat_to_rotvec(quat_multiply(truth[2], quat_conjugate(estimate))))
+    assert np.all(np.abs(error[:2]) <= 0.5), error
+    rest_mean = np.concatenate(rates).mean(axis=0)
+    bias = np.array(doc["gyro_bias_rad_s"])
+    assert np.all(np.abs(bias - rest_mean) <= 0.05 * np.abs(rest_mean)), (bias, rest_mean)
