@@ -128,8 +128,9 @@ class NavigationSession:
         """
         t = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
         n = t.shape[0]
-        w = self.calibration.apply_gyro(np.asarray(gyro_rad_s, dtype=np.float64).reshape(n, 3))
-        f = self.calibration.apply_accel(np.asarray(accel_m_s2, dtype=np.float64).reshape(n, 3))
+        with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf rows are dropped below
+            w = self.calibration.apply_gyro(np.asarray(gyro_rad_s, np.float64).reshape(n, 3))
+            f = self.calibration.apply_accel(np.asarray(accel_m_s2, np.float64).reshape(n, 3))
         m: FloatArray | None = None
         if mag_t is not None:
             m = np.asarray(mag_t, dtype=np.float64).reshape(n, 3).copy()

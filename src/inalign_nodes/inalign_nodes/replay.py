@@ -69,10 +69,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 class Progress:
     """A one-line progress bar on a terminal (nothing when stderr is not one)."""
 
-    def __init__(self, total_s: float, stream: TextIO = sys.stderr) -> None:
+    def __init__(self, total_s: float, stream: TextIO | None = None) -> None:
         self.total_s = max(total_s, 1e-9)
-        self.stream = stream
-        self.enabled = stream.isatty()
+        self.stream = stream if stream is not None else sys.stderr
+        self.enabled = self.stream.isatty()
         self._shown = -1.0
         self._start: float | None = None
 

@@ -1,0 +1,196 @@
+"""`inalign replay`: outputs, exit statuses, one-line errors, bad samples, rates, storages."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+
+from inalign_core.simulate import make_scenario, simulate
+from inalign_nodes import cdr, cli
+from inalign_nodes.bagio import IMU_TYPE, MAG_TYPE, BagWriter, typestore
+
+
+def write_bag(
+    path: Path,
+    stamps: np.ndarray,
+    gyro: np.ndarray,
+    accel: np.ndarray,
+    mag: np.ndarray | None,
+    storage: str = "mcap",
+) -> Path:
+    """A bag with /imu/data_raw (and /imu/mag) from arrays, as a driver would record it."""
+    n = stamps.shape[0]
+    imu = np.zeros((n, 37))
+    imu[:, 4] = -1.0
+    imu[:, 13:16] = gyro
+    imu[:, 25:28] = accel
+    imu_block = cdr.encode(cdr.layout(IMU_TYPE, "imu_link"), stamps, imu)
+    mag_block = None
+    if mag is not None:
+        m = np.zeros((n, 12))
+        m[:, 0:3] = mag
+        mag_block = cdr.encode(cdr.layout(MAG_TYPE, "imu_link"), stamps, m)
+    with BagWriter(path, storage=storage) as writer:
+        writer.add_topic("/imu/data_raw", IMU_TYPE)
+        if mag_block is not None:
+            writer.add_topic("/imu/mag", MAG_TYPE)
+        for i in range(n):
+            writer.write_raw("/imu/data_raw", float(stamps[i]), imu_block[i].tobytes())
+            if mag_block is not None:
+                writer.write_raw("/imu/mag", float(stamps[i]), mag_block[i].tobytes())
+    return path
+
+
+def _sim(rate_hz: float = 100.0, rest_s: float = 14.0, swing_s: float = 4.0, seed: int = 1):
+    scenario = make_scenario(
+        "static-pendulum", duration_s=rest_s + swing_s, rest_s=rest_s, rate_hz=rate_hz
+    )
+    return simulate(scenario, imu="gx2", seed=seed)
+
+
+def _replay(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    code = cli.main(["replay", *args])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _params(tmp_path: Path) -> Path:
+    path = tmp_path / "params.yaml"
+    path.write_text(
+        "alignment_node:\n  ros__parameters:\n    min_static_s: 5.0\n    max_static_s: 30.0\n"
+        "    coarse_s: 2.0\n"
+    )
+    return path
+
+
+def test_replay_writes_the_result_and_what_the_live_graph_publishes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sim = _sim()
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    code, out, err = _replay(
+        capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(_params(tmp_path))
+    )
+    assert code == 0, err
+    assert out.startswith("aligned")
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["status"] == "aligned" and doc["mode"] == "full"
+    assert doc["input"]["imu_messages"] == len(sim.stamps)
+    with AnyReader([tmp_path / "out" / "bag"], default_typestore=typestore()) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        latched = {
+            c.topic: c.ext.offered_qos_profiles[0].durability.name for c in reader.connections
+        }
+    assert counts["/alignment/result"] == 1 and counts["/alignment/initial_pose"] == 1
+    end = doc["static_window"]["end"]
+    after = int(np.count_nonzero(sim.stamps > end))
+    assert counts["/odometry/ins"] == after and counts["/imu/data"] == after
+    assert latched["/alignment/result"] == "TRANSIENT_LOCAL"
+
+
+def test_sqlite3_input_and_other_rates_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    for rate, storage in ((50.0, "sqlite3"), (500.0, "mcap")):
+        sim = _sim(rate_hz=rate, rest_s=12.0, swing_s=2.0)
+        bag = write_bag(
+            tmp_path / f"bag{rate:g}",
+            sim.stamps,
+            sim.gyro_rad_s,
+            sim.accel_m_s2,
+            sim.mag_t,
+            storage=storage,
+        )
+        out = tmp_path / f"out{rate:g}"
+        code, _, err = _replay(capsys, str(bag), "-o", str(out), "--params", str(_params(tmp_path)))
+        assert code == 0, err
+        doc = json.loads((out / "alignment.json").read_text())
+        assert doc["rate_hz"] == pytest.approx(rate, rel=1e-6)
+
+
+def test_bad_samples_are_skipped_and_counted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sim = _sim()
+    accel = sim.accel_m_s2.copy()
+    stamps = sim.stamps.copy()
+    accel[300] = np.nan
+    accel[1500] = np.inf  # after the window: the navigation must skip it too
+    stamps[600] = stamps[598]  # goes backwards
+    bag = write_bag(tmp_path / "bag", stamps, sim.gyro_rad_s, accel, sim.mag_t)
+    code, _, err = _replay(
+        capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(_params(tmp_path))
+    )
+    assert code == 0, err
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["input"]["skipped_non_finite"] == 1
+    assert doc["input"]["skipped_non_monotonic"] == 1
+    assert doc["navigation"]["skipped_non_finite"] == 1
+    assert all(np.isfinite(doc["attitude"]["quaternion_xyzw"]))
+
+
+def test_failed_alignment_exits_2_with_its_reason(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sim = simulate(make_scenario("pendulum", duration_s=12.0), imu="gx2", seed=0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    code, _, _ = _replay(capsys, str(bag), "-o", str(tmp_path / "out"))
+    assert code == 2
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["status"] == "failed" and doc["reason"]
+    assert doc["attitude"] is None
+
+
+@pytest.mark.parametrize(
+    ("case", "message"),
+    [
+        ("missing_bag", "no such bag"),
+        ("missing_topic", "no topic /imu/nothing"),
+        ("truncated", "corrupt|not a readable"),
+        ("units_g", "not in m/s"),
+        ("no_mag", "no magnetometer samples"),
+    ],
+)
+def test_bad_input_is_one_line_exit_1_and_no_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], case: str, message: str
+) -> None:
+    sim = _sim(rest_s=12.0, swing_s=1.0)
+    args = []
+    bag = tmp_path / "bag"
+    if case == "missing_bag":
+        bag = tmp_path / "nothing"
+    else:
+        accel = sim.accel_m_s2 / 9.80665 if case == "units_g" else sim.accel_m_s2
+        mag = None if case == "no_mag" else sim.mag_t
+        write_bag(bag, sim.stamps, sim.gyro_rad_s, accel, mag)
+    if case == "missing_topic":
+        args = ["--imu-topic", "/imu/nothing"]
+    if case == "truncated":
+        storage = next(bag.glob("*.mcap"))
+        storage.write_bytes(storage.read_bytes()[:-20000])
+    code, _, err = _replay(
+        capsys, str(bag), "-o", str(tmp_path / "out"), *args, "--params", str(_params(tmp_path))
+    )
+    assert code == 1
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("inalign replay: ")
+
+    assert re.search(message, lines[0]), lines[0]
+    assert not (tmp_path / "out").exists()
+    assert not list(tmp_path.glob(".out.partial-*"))
+
+
+def test_existing_output_is_not_overwritten_without_asking(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "out").mkdir()
+    sim = _sim(rest_s=12.0, swing_s=1.0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"))
+    assert code == 1 and "exists already" in err
