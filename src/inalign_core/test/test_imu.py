@@ -163,18 +163,6 @@ def test_imu_sample_is_immutable() -> None:
 # --- calibration --------------------------------------------------------------------------
 
 
-def _sample_calibration() -> Calibration:
-    rng = np.random.default_rng(5)
-    return Calibration(
-        gyro_bias_rad_s=rng.normal(0, 1e-3, 3),
-        gyro_matrix=np.eye(3) + rng.normal(0, 1e-3, (3, 3)),
-        accel_bias_m_s2=rng.normal(0, 0.05, 3),
-        accel_matrix=np.eye(3) + rng.normal(0, 1e-3, (3, 3)),
-        mag_hard_iron_t=rng.normal(0, 1e-5, 3),
-        mag_soft_iron=np.eye(3) + rng.normal(0, 0.05, (3, 3)),
-    )
-
-
 def test_default_calibration_is_identity() -> None:
     cal = Calibration()
     raw = np.random.default_rng(6).normal(size=(10, 3))
