@@ -1,4 +1,4 @@
-# inalign: make setup | make test   (each target bootstraps the environment on first use)
+# inalign: make setup | make demo | make test  (each bootstraps the environment on first use)
 SHELL := /bin/bash
 .SHELLFLAGS := -eo pipefail -c
 .DEFAULT_GOAL := help
@@ -16,12 +16,15 @@ PACKAGE_FILES := $(shell find $(ROOT)/src -type f \( -name '*.py' -o -name 'pack
 	-o -name 'setup.cfg' -o -name '*.yaml' -o -name 'py.typed' \) -not -path '*/test/*' \
 	-not -path '*/__pycache__/*' | sort)
 
-.PHONY: help setup test lint typecheck pytest bench clean
+.PHONY: help setup demo figures test lint typecheck pytest bench clean
 
 help:
 	@echo "make setup   create .venv, install ros2_ws/requirements.txt, colcon build"
+	@echo "make demo    setup, then emulated GX2 -> the three nodes -> recording -> replays ->"
+	@echo "             report, in out/demo/ (DEMO_ARGS='--speed 1 --seed 3 ...')"
 	@echo "make test    setup, then ruff, mypy and pytest over src/*/test and test/"
 	@echo "make bench   setup, then the benchmarks: bench/results.md and bench/results.json"
+	@echo "make figures demo, then the README figures into docs/figures/"
 
 setup: $(VENV)/.installed $(WS)/install/.built
 
@@ -42,6 +45,16 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 		|| { cat $(WS)/log/make-build.log; exit 1; }
 	@grep '^Summary' $(WS)/log/make-build.log
 	@touch $@
+
+demo: setup
+	@$(ACTIVATE) && cd $(ROOT) && inalign_demo $(DEMO_ARGS)
+
+# The README's two demo figures, regenerated from a fresh demo run (committed in docs/figures).
+figures: demo
+	@mkdir -p $(ROOT)/docs/figures
+	@cp $(ROOT)/out/demo/report/position.png $(ROOT)/out/demo/report/attitude.png \
+		$(ROOT)/docs/figures/
+	@echo "docs/figures/position.png, docs/figures/attitude.png updated"
 
 lint: setup
 	@$(ACTIVATE) && cd $(ROOT) && ruff check src test bench conftest.py \

@@ -127,6 +127,118 @@ def bench_replay(quick: bool) -> dict[str, Any]:
     }
 
 
+def _cpu_seconds(pid: int) -> float:
+    """utime + stime of a process from /proc, s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
+    """The three nodes as processes against the emulator: latency to odometry/ins and CPU.
+
+    Latency: from the return of the emulator's write of a record (CLOCK_MONOTONIC, shared by
+    all processes) to the arrival of the odometry message whose stamp is that record's.
+    """
+    import random
+
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import qos_profile_sensor_data
+
+    from gx2_driver.emulator import Gx2Emulator, static_source
+
+    root = HERE.parent / "ros2_ws" / "install"
+    work = TMP / f"live_{rate_hz:g}"
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(random.randint(120, 200))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    writes: list[tuple[float, float]] = []  # (wall clock, monotonic) of each record's write
+    link = work / "gx2"
+    emulator = Gx2Emulator(
+        link,
+        source=static_source(rate_hz),
+        rate_hz=rate_hz,
+        on_write=lambda _r, _t, mono: writes.append((time.time(), mono)),
+    )
+    fast = ["-p", "min_static_s:=3.0", "-p", "max_static_s:=4.0", "-p", "coarse_s:=1.0"]
+    commands = {
+        "gx2_node": (["gx2_driver", "gx2_node"], ["-p", f"port:={link}"]),
+        "alignment_node": (["inalign_nodes", "alignment_node"], fast),
+        "strapdown_node": (["inalign_nodes", "strapdown_node"], []),
+    }
+    received: list[tuple[float, float]] = []  # (stamp, monotonic arrival)
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("bench_probe", context=context)
+
+    def on_odometry(message: Odometry) -> None:
+        stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
+        received.append((stamp, time.monotonic()))
+
+    node.create_subscription(Odometry, "odometry/ins", on_odometry, qos_profile_sensor_data)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    processes: dict[str, subprocess.Popen[bytes]] = {}
+    emulator.start()
+    try:
+        for name, ((package, exe), extra) in commands.items():
+            processes[name] = subprocess.Popen(
+                [str(root / package / "lib" / package / exe), "--ros-args", *extra],
+                env=env,
+                stdout=subprocess.DEVNULL,
+                stderr=(work / f"{name}.stderr").open("wb"),
+            )
+        deadline = time.monotonic() + 60.0
+        while not received and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        if not received:
+            raise RuntimeError("no odometry/ins within 60 s")
+        cpu0 = {name: _cpu_seconds(p.pid) for name, p in processes.items()}
+        start, first = time.monotonic(), len(received)
+        writes_before = len(writes)
+        while time.monotonic() - start < seconds:
+            executor.spin_once(timeout_sec=0.05)
+        elapsed = time.monotonic() - start
+        cpu = {name: (_cpu_seconds(p.pid) - cpu0[name]) / elapsed for name, p in processes.items()}
+        written = len(writes) - writes_before
+    finally:
+        for p in processes.values():
+            p.send_signal(2)
+        for p in processes.values():
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        emulator.stop()
+    wall = np.array([w[0] for w in writes])
+    mono = np.array([w[1] for w in writes])
+    latencies = []
+    for stamp, arrival in received[first:]:
+        k = int(np.argmin(np.abs(wall - stamp)))
+        if abs(wall[k] - stamp) < 0.4 / rate_hz:
+            latencies.append(arrival - mono[k])
+    lat = np.array(latencies) * 1e3
+    return {
+        "rate_hz": rate_hz,
+        "seconds": elapsed,
+        "records_written": written,
+        "odometry_received": len(received) - first,
+        "matched": int(lat.size),
+        "latency_median_ms": float(np.median(lat)) if lat.size else float("nan"),
+        "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
+        "cpu_share": cpu,
+        "cpu_share_total": float(sum(cpu.values())),
+    }
+
+
 def _per_call_us(func: Callable[[], object], number: int) -> float:
     return min(timeit.repeat(func, number=number, repeat=3)) / number * 1e6
 
@@ -260,6 +372,29 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             "\nLatency: from the return of the emulator's write of a record's last byte to the "
             "driver's sample callback."
         )
+    live = results.get("live")
+    if live:
+        lines += [
+            "",
+            "## Live graph (gx2_node, alignment_node, strapdown_node as processes, emulator)",
+            "",
+            "| rate Hz | records | odometry | latency median ms | p99 ms | CPU of one core "
+            "(gx2 / alignment / strapdown / total) |",
+            "|---|---|---|---|---|---|",
+        ]
+        for row in live:
+            c = row["cpu_share"]
+            lines.append(
+                f"| {row['rate_hz']:.2f} | {row['records_written']} | {row['odometry_received']} "
+                f"| {row['latency_median_ms']:.2f} | {row['latency_p99_ms']:.2f} | "
+                f"{c['gx2_node'] * 100:.0f} % / {c['alignment_node'] * 100:.0f} % / "
+                f"{c['strapdown_node'] * 100:.0f} % / {row['cpu_share_total'] * 100:.0f} % |"
+            )
+        lines.append(
+            "\nLatency: from the emulator's write of a record (monotonic clock, shared by the "
+            "processes) to the arrival of its odometry/ins message in a probe process; CPU: "
+            "utime + stime from /proc over the measured seconds, after alignment."
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -267,12 +402,14 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="10 min replay instead of 1 h")
     parser.add_argument("--driver-seconds", type=float, default=10.0)
+    parser.add_argument("--live-seconds", type=float, default=20.0)
     args = parser.parse_args()
     TMP.mkdir(parents=True, exist_ok=True)
     machine = _machine()
     results: dict[str, Any] = {"machine": machine}
     results["core"] = bench_core()
     results["driver"] = bench_driver(args.driver_seconds)
+    results["live"] = [bench_live(100.0, args.live_seconds), bench_live(266.67, args.live_seconds)]
     results["replay"] = bench_replay(args.quick)
     text = _markdown(machine, results)
     (HERE / "results.md").write_text(text)

@@ -154,8 +154,13 @@ class Harness:
         """The node's newest published diagnostic status and its values."""
         self.diagnostics.clear()
         node.publish_diagnostics()
-        self.spin_until(lambda: bool(self.diagnostics))
-        status = self.diagnostics[-1].status[0]
+
+        def mine() -> list[Any]:
+            name = f"{node.get_name()}:"
+            return [s for a in self.diagnostics for s in a.status if s.name.startswith(name)]
+
+        self.spin_until(lambda: bool(mine()))
+        status = mine()[-1]
         return status, {kv.key: kv.value for kv in status.values}
 
     def close(self) -> None:
@@ -218,8 +223,8 @@ def test_nan_inf_and_saturated_samples_are_counted_and_never_reach_the_filter(
 def test_stamps_going_backwards_are_counted_and_dropped(harness: Harness) -> None:
     clean = _rest()
     order = list(range(clean.t.shape[0]))
-    # Three stale samples re-sent late, and one duplicate of the sample just sent.
-    for at, old in ((100, 60), (180, 179), (181, 30)):
+    # Three stale samples (up to 0.6 s old) re-sent late, and one duplicate.
+    for at, old in ((100, 60), (180, 179), (181, 120)):
         order.insert(order.index(at) + 1, old)
     order.insert(order.index(250) + 1, 250)
     harness.feed(clean.take(np.array(order)))
@@ -313,6 +318,8 @@ def test_strapdown_skips_bad_samples_and_resets_when_time_jumps_back(
     assert values["state"] == "waiting_for_alignment"
     assert values["resets"] == "1"
     assert h.odometry == []
+    _, values = h.status(h.alignment)
+    assert values["restarts"] == "1" and values["state"] in ("waiting_for_rest", "coarse")
 
     # A new result (re-published) starts navigation again, from the buffered samples on.
     result = dataclasses.replace(_reference(_consumed(rest)), window_end_s=T0 + 0.5)

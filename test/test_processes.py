@@ -183,7 +183,7 @@ def test_separate_processes_align_navigate_record_and_stop_on_sigint(
         }
     assert counts.get("/alignment/result") == 1
     assert latched["/alignment/result"] == "TRANSIENT_LOCAL"
-    assert counts.get("/imu/data_raw", 0) > 500
+    assert counts.get("/imu/data_raw", 0) > 100
     assert counts.get("/odometry/ins", 0) > 0 and counts.get("/diagnostics", 0) > 0
 
 

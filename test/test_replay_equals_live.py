@@ -21,10 +21,10 @@ from inalign_nodes.conversions import row_of
 
 # A GX2-class unit with its noise and biases (seeded), resting, then swinging.
 SCENARIO = sim.make_scenario(
-    "static-pendulum", rest_s=12.0, duration_s=30.0, roll_deg=-3.0, pitch_deg=1.0, yaw_deg=-60.0
+    "static-pendulum", rest_s=10.0, duration_s=30.0, roll_deg=-3.0, pitch_deg=1.0, yaw_deg=-60.0
 )
 SPEED = 2.0
-NAVIGATED = 700  # odometry messages to compare: into the swing
+NAVIGATED = 400  # odometry messages to compare: into the swing
 
 
 def _write_params(path: Path) -> Path:

@@ -30,6 +30,7 @@ setup(
             "strapdown_node = inalign_nodes.strapdown_node:main",
             "inalign_graph = inalign_nodes.graph:main",
             "inalign_recorder = inalign_nodes.recorder:main",
+            "inalign_demo = inalign_nodes.demo:main",
         ],
     },
 )

@@ -35,7 +35,7 @@ import threading
 import time
 import tty
 from collections import deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,14 +110,23 @@ def static_source(
 
 
 def simulated_source(
-    scenario: str, rate_hz: float = 100.0, seed: int = 0, imu: str = "gx2", ideal: bool = False
+    scenario: str,
+    rate_hz: float = 100.0,
+    seed: int = 0,
+    imu: str = "gx2",
+    ideal: bool = False,
+    overrides: Mapping[str, float] | None = None,
 ) -> SampleSource:
-    """Samples of :mod:`inalign_core.simulate` scenario ``scenario`` at ``rate_hz``."""
+    """Samples of :mod:`inalign_core.simulate` scenario ``scenario`` at ``rate_hz``.
+
+    ``overrides`` replaces fields of the scenario (``rest_s``, ``duration_s``, ...), as
+    ``inalign simulate --rest --duration`` does, so both give the same samples.
+    """
     from inalign_core import simulate as sim
 
     name = _SIMULATED_ALIASES.get(scenario, scenario)
     try:
-        sc = sim.make_scenario(name, rate_hz=rate_hz)
+        sc = sim.make_scenario(name, rate_hz=rate_hz, **dict(overrides or {}))
         chunks = sim.iter_simulation(sc, imu, seed, ideal, chunk_samples=2000)
         for chunk in chunks:
             t = chunk.stamps - sc.t0_s
@@ -144,15 +153,27 @@ def scenario_names() -> list[str]:
 
 
 def make_source(
-    scenario: str, rate_hz: float = 100.0, seed: int = 0, imu: str = "gx2", ideal: bool = False
+    scenario: str,
+    rate_hz: float = 100.0,
+    seed: int = 0,
+    imu: str = "gx2",
+    ideal: bool = False,
+    overrides: Mapping[str, float] | None = None,
 ) -> SampleSource:
-    """The sample source of a scenario name (see :func:`scenario_names`)."""
+    """The sample source of a scenario name (see :func:`scenario_names`).
+
+    ``overrides``: fields of a simulated scenario to replace (see :func:`simulated_source`).
+    """
     if scenario == "static":
+        if overrides:
+            raise EmulatorError(
+                "the built-in static scenario has no rest or duration to set; use simulated-static"
+            )
         return static_source(rate_hz)
     names = scenario_names()
     if scenario not in names:
         raise EmulatorError(f"unknown scenario {scenario!r}; choose one of {', '.join(names)}")
-    source = simulated_source(scenario, rate_hz, seed, imu, ideal)
+    source = simulated_source(scenario, rate_hz, seed, imu, ideal, overrides)
     # Fail now, not in the emulator's thread, if the scenario or IMU model is invalid.
     first = next(source)
 
@@ -765,6 +786,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--imu", default="gx2", help="simulator sensor-error preset (gx2)")
     ap.add_argument("--ideal", action="store_true", help="simulated sensors without errors")
     ap.add_argument("--duration", type=float, default=None, help="exit after this many wall s")
+    ap.add_argument(
+        "--rest", type=float, default=None, metavar="S", help="simulated scenario: initial rest, s"
+    )
+    ap.add_argument(
+        "--sim-duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="simulated scenario: length, s (then its last sample is held)",
+    )
     f = ap.add_argument_group("faults")
     f.add_argument("--corrupt-every", type=int, default=0, metavar="N")
     f.add_argument("--garbage-every", type=int, default=0, metavar="N")
@@ -802,7 +833,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             jitter_s=args.jitter,
             seed=args.seed,
         )
-        source = make_source(args.scenario, args.rate, args.seed, args.imu, args.ideal)
+        overrides = {
+            field: value
+            for field, value in (("rest_s", args.rest), ("duration_s", args.sim_duration))
+            if value is not None
+        }
+        source = make_source(args.scenario, args.rate, args.seed, args.imu, args.ideal, overrides)
         emulator = Gx2Emulator(args.link, source, args.rate, args.speed, faults)
         emulator.start()
     except EmulatorError as exc:

@@ -48,6 +48,8 @@ from inalign_core.static_detector import GlrtConfig, StreamingStaticDetector
 from inalign_core.types import FloatArray
 
 BoolArray = npt.NDArray[np.bool_]
+# A sample inside the Aligner: stamp, calibrated gyro, accel, mag, raw gyro, accel, mag.
+_Row = tuple[float, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
 
 MODES = ("coarse", "paper", "full")
 
@@ -358,19 +360,23 @@ class Aligner:
         self.result: AlignmentResult | None = None
         self.rate_hz = 0.0
         self._last_stamp = -math.inf
-        self._startup: list[tuple[float, FloatArray, FloatArray, FloatArray, bool]] = []
+        self._startup: list[
+            tuple[
+                float, FloatArray, FloatArray, FloatArray, bool, FloatArray, FloatArray, FloatArray
+            ]
+        ] = []
         self._detector: StreamingStaticDetector | None = None
         self._lag_samples = 0
         # Samples of the current rest not yet committed (the newest W, plus any bridged
         # non-quiet run), as (stamp, gyro, accel, mag) rows.
-        self._lag: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._lag: list[_Row] = []
         self._quiet_lost_at: float | None = None
         self._window: _Window | None = None
-        self._coarse_rows: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._coarse_rows: list[_Row] = []
         self._coarse_q: FloatArray | None = None
         self._navigator: Navigator | None = None
         self._leftover: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
-        self._pending_nav: list[tuple[float, FloatArray, FloatArray, FloatArray]] = []
+        self._pending_nav: list[_Row] = []
 
     # ------------------------------------------------------------------------- input
 
@@ -404,18 +410,25 @@ class Aligner:
             self._leftover.extend(zip(t.tolist(), w, f, m, strict=True))
             return self.result
         keep, gaps = self._screen(t, w, f)
-        t, w, f, m = t[keep], w[keep], f[keep], m[keep]
-        w = self.calibration.apply_gyro(w)
-        f = self.calibration.apply_accel(f)
+        # Raw copies travel with the samples: what is left after the window goes to the
+        # navigation, which applies the calibration itself.
+        t, w_raw, f_raw, m_raw = t[keep], w[keep], f[keep], m[keep]
+        w = self.calibration.apply_gyro(w_raw)
+        f = self.calibration.apply_accel(f_raw)
+        m = m_raw.copy()
         has_mag = np.all(np.isfinite(m), axis=1)
         if np.any(has_mag):
             m[has_mag] = self.calibration.apply_mag(m[has_mag])
         if self._detector is None:
-            self._startup.extend(zip(t.tolist(), w, f, m, gaps.tolist(), strict=True))
+            self._startup.extend(
+                zip(t.tolist(), w, f, m, gaps.tolist(), w_raw, f_raw, m_raw, strict=True)
+            )
             if len(self._startup) < _RATE_SAMPLES:
                 return None
             rows, self._startup = self._startup, []
-            magnitude = float(np.median([np.linalg.norm(r[2]) for r in rows]))
+            # The first _RATE_SAMPLES samples, whatever the chunking (live == replay).
+            first = rows[:_RATE_SAMPLES]
+            magnitude = float(np.median([np.linalg.norm(r[2]) for r in first]))
             if not 0.5 * self.gravity_m_s2 < magnitude < 1.5 * self.gravity_m_s2:
                 self._fail(
                     f"specific force of the first samples is {magnitude:.3f}, expected about "
@@ -423,24 +436,25 @@ class Aligner:
                     bad_input=True,
                 )
                 return self.result
-            self._start_detector(np.array([r[0] for r in rows]))
+            self._start_detector(np.array([r[0] for r in first]))
             t = np.array([r[0] for r in rows])
             w, f, m = (np.array([r[i] for r in rows]).reshape(-1, 3) for i in (1, 2, 3))
             gaps = np.array([r[4] for r in rows], dtype=bool)
+            w_raw, f_raw, m_raw = (np.array([r[i] for r in rows]).reshape(-1, 3) for i in (5, 6, 7))
         assert self._detector is not None
         quiet = self._detector.update(t, w, f).window_static.tolist()
         for k, tk in enumerate(t.tolist()):
             if self.result is not None:
-                self._leftover.append((tk, w[k], f[k], m[k]))
+                self._leftover.append((tk, w_raw[k], f_raw[k], m_raw[k]))
                 continue
             if gaps[k]:
                 self.counts.gaps += 1
                 if self._window is not None:
                     self._end_window(f"gap in the data at {tk:.3f} s")
                     if self.result is not None:
-                        self._leftover.append((tk, w[k], f[k], m[k]))
+                        self._leftover.append((tk, w_raw[k], f_raw[k], m_raw[k]))
                         continue
-            self._detect(tk, w[k], f[k], m[k], quiet[k])
+            self._detect((tk, w[k], f[k], m[k], w_raw[k], f_raw[k], m_raw[k]), quiet[k])
         self._flush_navigator()
         return self.result
 
@@ -510,23 +524,26 @@ class Aligner:
         self._detector = StreamingStaticDetector(glrt)
         self._lag_samples = glrt.window
 
-    def _detect(self, t: float, w: FloatArray, f: FloatArray, m: FloatArray, quiet: bool) -> None:
-        """One sample through the rest state machine (``quiet``: its window is static)."""
+    def _detect(self, row: _Row, quiet: bool) -> None:
+        """One sample through the rest state machine (``quiet``: its window is static).
+
+        ``row``: stamp, calibrated gyro, accel, mag, then the raw gyro, accel, mag.
+        """
+        t = row[0]
         if self._window is None:
             if quiet:
                 self._window = _Window(start_s=t, end_s=t)
                 self.state = AlignmentState.COARSE
-                self._lag = [(t, w, f, m)]
+                self._lag = [row]
                 self._quiet_lost_at = None
             return
-        self._lag.append((t, w, f, m))
+        self._lag.append(row)
         if quiet:
             self._quiet_lost_at = None
             while len(self._lag) > self._lag_samples:
                 self._commit(self._lag.pop(0))
                 if self.result is not None:
-                    self._leftover.extend(self._lag)
-                    self._lag = []
+                    self._leave_lag()
                     return
             return
         if self._quiet_lost_at is None:
@@ -536,12 +553,16 @@ class Aligner:
         if t - self._quiet_lost_at > self.config.motion_gap_s + self.config.detector_window_s:
             self._end_window(f"motion detected at {self._quiet_lost_at:.3f} s")
             if self.result is not None:
-                self._leftover.extend(self._lag)
-                self._lag = []
+                self._leave_lag()
 
-    def _commit(self, row: tuple[float, FloatArray, FloatArray, FloatArray]) -> None:
+    def _leave_lag(self) -> None:
+        """The samples not committed to the window go, raw, to the leftovers."""
+        self._leftover.extend((r[0], r[4], r[5], r[6]) for r in self._lag)
+        self._lag = []
+
+    def _commit(self, row: _Row) -> None:
         """A sample of the static window: into the coarse sums and the filter."""
-        t, _, f, m = row
+        t, f, m = row[0], row[2], row[3]
         win = self._window
         assert win is not None
         if win.samples == 0:

@@ -254,6 +254,7 @@ def test_result_does_not_depend_on_how_the_samples_are_chunked() -> None:
     whole, single = align(len(sim.stamps)), align(1)
     assert whole.aligned and single.aligned
     assert whole.window_end_s == single.window_end_s
+    assert whole.rate_hz == single.rate_hz
     assert whole.q_enu_flu is not None and single.q_enu_flu is not None
     np.testing.assert_array_equal(whole.q_enu_flu, single.q_enu_flu)
     assert whole.gyro_bias_cov is not None and single.gyro_bias_cov is not None
@@ -284,3 +285,19 @@ def test_alignment_json_follows_the_design_schema() -> None:
     assert case.result.q_enu_flu is not None
     np.testing.assert_allclose([w, x, y, z], case.result.q_enu_flu)
     assert doc["rate_hz"] == pytest.approx(100.0)
+
+
+def test_leftover_samples_are_the_raw_readings_for_the_navigation() -> None:
+    sim = simulate(make_scenario("static-pendulum", duration_s=16.0, rest_s=12.0), seed=3)
+    calibration = Calibration(gyro_bias_rad_s=np.array([0.01, -0.02, 0.003]))
+    cfg = AlignerConfig(min_static_s=5.0, max_static_s=30.0, coarse_s=2.0, lat_rad=0.785398)
+    aligner = Aligner(cfg, calibration=calibration)
+    result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    assert result is not None and result.aligned and result.window_end_s is not None
+    t, gyro, accel, mag = aligner.leftover()
+    first = int(np.searchsorted(sim.stamps, t[0]))
+    assert t[0] > result.window_end_s
+    np.testing.assert_array_equal(t, sim.stamps[first:])
+    np.testing.assert_array_equal(gyro, sim.gyro_rad_s[first:])  # not bias-corrected twice
+    np.testing.assert_array_equal(accel, sim.accel_m_s2[first:])
+    np.testing.assert_array_equal(mag, sim.mag_t[first:])

@@ -7,7 +7,8 @@ bad sample and when alignment ends, happens there, as in `inalign replay`. The r
 once on `alignment/result` (the Imu bundle of :mod:`inalign_nodes.conversions`) and
 `alignment/initial_pose`, reliable and transient-local so a later strapdown node still gets
 it. A failed alignment publishes nothing but an ERROR diagnostic with its reason, until
-`alignment/restart`.
+`alignment/restart`, or until the stamps jump back by more than a second (a looping bag),
+which also starts a new alignment.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from sensor_msgs.msg import Imu, MagneticField
 from std_srvs.srv import Trigger
 
 from inalign_core.alignment import Aligner, AlignmentResult, AlignmentState, compass_heading_deg
+from inalign_core.imu import Calibration
 from inalign_core.rotation import quat_to_euler
 from inalign_nodes import params
 from inalign_nodes.conversions import (
@@ -36,6 +38,7 @@ from inalign_nodes.conversions import (
     stamp_seconds,
 )
 from inalign_nodes.node_support import (
+    JUMP_BACK_S,
     LATCHED_QOS,
     SENSOR_QOS,
     MagPairing,
@@ -54,11 +57,9 @@ POSE_FRAME_ID = "odom"
 STALE_INPUT_S = 2.0
 
 
-def build_aligner(values: Mapping[str, Any]) -> Aligner:
+def build_aligner(values: Mapping[str, Any], calibration: Calibration) -> Aligner:
     """The Aligner of these parameter values (the same calls as `inalign replay`)."""
-    return Aligner(
-        params.aligner_config(values), params.noise_model(values), params.calibration(values)
-    )
+    return Aligner(params.aligner_config(values), params.noise_model(values), calibration)
 
 
 class AlignmentNode(Node):
@@ -67,7 +68,9 @@ class AlignmentNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("alignment_node", **kwargs)
         values = declare_specs(self, params.ALIGNMENT_PARAMS)
-        self.aligner = build_aligner(values)
+        # calibration_file is read-only: read once, so a restart cannot fail on the file.
+        self.calibration = params.calibration(values)
+        self.aligner = build_aligner(values, self.calibration)
         self.parameters = ParameterUpdates(
             self,
             params.ALIGNMENT_PARAMS,
@@ -81,10 +84,10 @@ class AlignmentNode(Node):
         self.after_result = 0
         self.restarts = 0
         self._last_input = -math.inf
+        self._newest = -math.inf
         self.events = QosEvents(self)
-        pub_events = self.events.publisher()
         self.pub_result = self.create_publisher(
-            Imu, "alignment/result", LATCHED_QOS, event_callbacks=pub_events
+            Imu, "alignment/result", LATCHED_QOS, event_callbacks=self.events.publisher()
         )
         self.pub_pose = self.create_publisher(
             PoseWithCovarianceStamped,
@@ -124,6 +127,13 @@ class AlignmentNode(Node):
         self.imu_messages += 1
         self._last_input = time.monotonic()
         stamp = stamp_seconds(message.header.stamp)
+        if stamp < self._newest - JUMP_BACK_S:
+            self.get_logger().warning(
+                f"stamp {stamp:.3f} s is {self._newest - stamp:.1f} s before the newest sample "
+                "(a restarted recording?): alignment restarted"
+            )
+            self.restart()
+        self._newest = max(self._newest, stamp)
         mag = self.mag.take(stamp)
         if self.aligner.result is not None:
             # Done: the Aligner would keep every further sample as a leftover.
@@ -164,19 +174,26 @@ class AlignmentNode(Node):
         )
         self.publish_diagnostics()
 
+    def restart(self) -> None:
+        """A new Aligner with the current parameters, waiting for rest again.
+
+        The previous result stays latched on alignment/result until a new one replaces it.
+        """
+        self.aligner = build_aligner(self.parameters.values, self.calibration)
+        self.mag.clear()
+        self.after_result = 0
+        self._newest = -math.inf
+        self.restarts += 1
+
     def _on_restart(
         self, _request: Trigger.Request, response: Trigger.Response
     ) -> Trigger.Response:
         try:
-            aligner = build_aligner(self.parameters.values)
+            self.restart()
         except ValueError as error:
             response.success = False
             response.message = f"cannot restart: {error}"
             return response
-        self.aligner = aligner
-        self.mag.clear()
-        self.after_result = 0
-        self.restarts += 1
         response.success = True
         response.message = "alignment restarted: waiting for rest"
         self.get_logger().info(response.message)

@@ -17,15 +17,14 @@ import sys
 import threading
 from collections.abc import Sequence
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import try_shutdown
 
 from gx2_driver.device import Gx2ConfigError
 from gx2_driver.node import Gx2Node
 from inalign_nodes.alignment_node import AlignmentNode
-from inalign_nodes.node_support import CONFIG_ERRORS, spin
+from inalign_nodes.node_support import CONFIG_ERRORS, init_ros, spin
 from inalign_nodes.strapdown_node import StrapdownNode
 
 STARTUP_ERRORS: tuple[type[BaseException], ...] = (Gx2ConfigError, *CONFIG_ERRORS)
@@ -33,7 +32,7 @@ STARTUP_ERRORS: tuple[type[BaseException], ...] = (Gx2ConfigError, *CONFIG_ERROR
 
 def main(argv: Sequence[str] | None = None) -> int:
     """`ros2 run inalign_nodes inalign_graph`: runs until Ctrl-C."""
-    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    stop = init_ros(argv)
     nodes: list[Node] = []
     driver_executor = SingleThreadedExecutor()
     filter_executor = SingleThreadedExecutor()
@@ -51,17 +50,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         filter_executor.add_node(nodes[0])
         filter_executor.add_node(nodes[1])
         driver_thread = threading.Thread(
-            target=spin, args=(driver_executor,), name="gx2-executor", daemon=True
+            target=spin, args=(driver_executor, stop), name="gx2-executor", daemon=True
         )
         driver_thread.start()
-        spin(filter_executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin(filter_executor, stop)
+    except KeyboardInterrupt:
         pass
     finally:
-        driver_executor.shutdown(timeout_sec=1.0)
-        filter_executor.shutdown(timeout_sec=1.0)
+        stop.set()
         if driver_thread is not None:
             driver_thread.join(2.0)
+        driver_executor.shutdown(timeout_sec=1.0)
+        filter_executor.shutdown(timeout_sec=1.0)
         for node in reversed(nodes):
             node.destroy_node()
         try_shutdown()

@@ -10,7 +10,9 @@ subscriptions by deciding on stamps (see :class:`MagPairing`).
 from __future__ import annotations
 
 import math
+import signal
 import sys
+import threading
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -31,6 +33,7 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 
@@ -60,6 +63,10 @@ OUTPUT_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 DIAGNOSTICS_PERIOD_S = 1.0
+# A stamp this much older than the newest one is a restarted recording, not a late sample.
+JUMP_BACK_S = 1.0
+# How often a spinning executable looks whether Ctrl-C was pressed, s.
+STOP_POLL_S = 0.1
 NAN3 = np.full(3, np.nan)
 
 
@@ -280,20 +287,34 @@ CONFIG_ERRORS: tuple[type[BaseException], ...] = (
 )
 
 
-def spin(executor: Executor) -> None:
-    """Spin until Ctrl-C or shutdown.
+def init_ros(argv: Sequence[str] | None) -> threading.Event:
+    """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event.
 
-    On SIGINT rclpy shuts the context down while the executor may be taking a message; the
-    error that take then raises is part of stopping, not a failure (it is re-raised while
-    the context is still up).
+    rclpy's own handlers shut the context down from under a running executor, whose take
+    of a message then fails with a traceback; here the spin loop sees the event, returns,
+    and the caller destroys the nodes and shuts down in order.
     """
+    rclpy.init(
+        args=list(argv) if argv is not None else sys.argv,
+        signal_handler_options=SignalHandlerOptions.NO,
+    )
+    stop = threading.Event()
+
+    def on_signal(_signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return stop
+
+
+def spin(executor: Executor, stop: threading.Event) -> None:
+    """Spin until ``stop`` is set or the context shuts down (checked ten times a second)."""
     try:
-        executor.spin()
+        while not stop.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=STOP_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except Exception:
-        if executor.context.ok():
-            raise
 
 
 def run_nodes(
@@ -304,7 +325,7 @@ def run_nodes(
     A configuration the nodes refuse (wrong parameter type or value, unreadable calibration)
     ends in one line on stderr and exit status 1.
     """
-    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    stop = init_ros(argv)
     nodes: list[Node] = []
     try:
         try:
@@ -316,8 +337,9 @@ def run_nodes(
         executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
-        spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin(executor, stop)
+        executor.shutdown()
+    except KeyboardInterrupt:
         pass
     finally:
         for node in reversed(nodes):

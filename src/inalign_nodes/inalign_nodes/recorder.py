@@ -16,15 +16,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import try_shutdown
 
 from inalign_nodes.bagio import BagError, BagWriter, typestore
-from inalign_nodes.node_support import spin
+from inalign_nodes.node_support import init_ros, spin
 
 DEFAULT_TOPICS = [
     "/imu/data_raw",
@@ -127,13 +126,14 @@ class RecorderNode(Node):
         if not self._closed:
             self._closed = True
             self.writer.close()
+            # Printed, not logged: after Ctrl-C the context (and /rosout with it) is gone.
             total = sum(self.counts.values())
-            self.get_logger().info(f"{total} messages written to {self.writer.path}")
+            print(f"inalign_recorder: {total} messages written to {self.writer.path}", flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """`ros2 run inalign_nodes inalign_recorder --ros-args -p output:=DIR`; stops on Ctrl-C."""
-    rclpy.init(args=list(argv) if argv is not None else sys.argv)
+    stop = init_ros(argv)
     node: RecorderNode | None = None
     status = 0
     try:
@@ -144,8 +144,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        spin(executor)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        spin(executor, stop)
+        executor.shutdown()
+    except KeyboardInterrupt:
         pass
     finally:
         if node is not None:

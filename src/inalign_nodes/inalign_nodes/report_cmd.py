@@ -10,8 +10,10 @@ errors (`inalign.truth` in the bag's metadata).
 The true bias a filter should find at rest is the part of the reading that is not the true
 signal, ``raw - true = (M - I) true + b + b_gm(t)`` (scale factor and misalignment ``M``,
 turn-on bias ``b``, Gauss-Markov part ``b_gm``): the simulator is re-run from the metadata
-(scenario, sensor model, seed) for the exact path, checked against the bag's first samples;
-where that fails the reference is ``b + b_gm(0)`` plus ``(M - I)`` times the signal at rest.
+(scenario, sensor model, seed) for the exact path, checked against the bag's first samples
+(for a live recording of the simulation, metadata ``recording``: from its ``first_sample``
+on, ``stamp_offset_s`` later, to float32 precision); where that fails the reference is
+``b + b_gm(0)`` plus ``(M - I)`` times the signal at rest.
 
 Writes `DIR/index.html`, its PNG figures (10 x 6 in at 100 dpi) and `DIR/summary.json`
 (the table's numbers).
@@ -234,29 +236,39 @@ def resimulate_bias(data: InputData, until_s: float) -> bool:
         seed = meta["seed"]
         if model not in SENSOR_MODELS or seed is None:
             return False
+        # A live recording of the simulation (the GX2 emulator playing it, `inalign_demo`)
+        # starts at sample `first_sample` of it, stamped `stamp_offset_s` later by the
+        # driver's clock, its values rounded to the float32 of the wire.
+        recording = meta.get("recording") or {}
+        first = int(recording.get("first_sample", 0))
+        offset = float(recording.get("stamp_offset_s", 0.0))
+        stamp_tol = 0.5 / scenario.rate_hz if recording else 1e-8
+        rtol, atol = (1e-6, 1e-9) if recording else (0.0, 1e-12)
         stamps: list[FloatArray] = []
         gyro: list[FloatArray] = []
         accel: list[FloatArray] = []
         for chunk in iter_simulation(scenario, imu=model, seed=int(seed)):
             if not stamps:
-                k = min(200, chunk.stamps.size, data.stamps.size)
+                k = min(200, chunk.stamps.size - first, data.stamps.size)
+                sim = slice(first, first + k)
                 same = (
-                    np.allclose(chunk.stamps[:k], data.stamps[:k], rtol=0.0, atol=1e-8)
-                    and np.allclose(chunk.gyro_rad_s[:k], data.gyro_rad_s[:k], rtol=0, atol=1e-12)
-                    and np.allclose(chunk.accel_m_s2[:k], data.accel_m_s2[:k], rtol=0, atol=1e-12)
+                    k > 0
+                    and np.allclose(chunk.stamps[sim] + offset, data.stamps[:k], 0.0, stamp_tol)
+                    and np.allclose(chunk.gyro_rad_s[sim], data.gyro_rad_s[:k], rtol, atol)
+                    and np.allclose(chunk.accel_m_s2[sim], data.accel_m_s2[:k], rtol, atol)
                 )
                 if not same:
                     return False
             errors = chunk.sensor_errors
             eye = np.eye(3)
-            stamps.append(chunk.stamps)
+            stamps.append(chunk.stamps + offset)
             gyro.append(
                 chunk.gyro_bias_rad_s + chunk.truth.gyro_rad_s @ (errors.gyro_matrix - eye).T
             )
             accel.append(
                 chunk.accel_bias_m_s2 + chunk.truth.accel_m_s2 @ (errors.accel_matrix - eye).T
             )
-            if chunk.stamps[-1] >= until_s:
+            if chunk.stamps[-1] + offset >= until_s:
                 break
     except Exception:  # an older or newer simulator: fall back to the metadata's values
         return False

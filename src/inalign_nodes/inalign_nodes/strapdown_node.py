@@ -42,6 +42,7 @@ from inalign_nodes.conversions import (
     stamp_seconds,
 )
 from inalign_nodes.node_support import (
+    JUMP_BACK_S,
     LATCHED_QOS,
     OUTPUT_QOS,
     SENSOR_QOS,
@@ -58,8 +59,6 @@ from inalign_nodes.node_support import (
 
 WAITING = "waiting_for_alignment"
 NAVIGATING = "navigating"
-# A stamp this much older than the newest one is a restarted recording, not a late sample.
-JUMP_BACK_S = 1.0
 # The IMU rate is the median step of the first usable stamps, as the Aligner estimates it.
 RATE_SAMPLES = 21
 STALE_INPUT_S = 2.0
@@ -95,6 +94,8 @@ class StrapdownNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("strapdown_node", **kwargs)
         values = declare_specs(self, params.STRAPDOWN_PARAMS)
+        # calibration_file is read-only: read once, so a restart cannot fail on the file.
+        self.calibration: Calibration = params.calibration(values)
         self._configure(values)
         self.parameters = ParameterUpdates(
             self,
@@ -158,7 +159,6 @@ class StrapdownNode(Node):
     def _configure(self, values: Mapping[str, Any]) -> None:
         """The core objects of these parameter values (the same calls as `inalign replay`)."""
         self.noise: NoiseModel = params.noise_model(values)
-        self.calibration: Calibration = params.calibration(values)
         self.config: NavSessionConfig = params.nav_session_config(values)
         self.values = dict(values)
         self.q_base_imu = mounting_quaternion(values["mounting_rpy_deg"])
