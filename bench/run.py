@@ -198,6 +198,11 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
             executor.spin_once(timeout_sec=0.05)
         if not received:
             raise RuntimeError("no odometry/ins within 60 s")
+        # The strapdown node first works through the samples it buffered during alignment:
+        # let it catch up before measuring the steady state.
+        settle = time.monotonic() + 3.0
+        while time.monotonic() < settle:
+            executor.spin_once(timeout_sec=0.05)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in processes.items()}
         start, first = time.monotonic(), len(received)
         writes_before = len(writes)
