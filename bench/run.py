@@ -319,6 +319,10 @@ def bench_driver(seconds: float) -> list[dict[str, Any]]:
     return rows
 
 
+def _record_name(record: object) -> str:
+    return f"0x{record:02X}" if isinstance(record, int) else str(record)
+
+
 def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
     lines = [
         "# inalign benchmarks",
@@ -369,7 +373,8 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
         ]
         for row in driver:
             lines.append(
-                f"| 0x{row['record']:02X} | {row['rate_hz']:.2f} | {row['link_use'] * 100:.0f} % "
+                f"| {_record_name(row['record'])} | {row['rate_hz']:.2f} | "
+                f"{row['link_use'] * 100:.0f} % "
                 f"| {row['written']} | {row['lost']} | {row['latency_median_ms']:.2f} | "
                 f"{row['latency_p99_ms']:.2f} |"
             )
@@ -416,9 +421,9 @@ def main() -> int:
     results["driver"] = bench_driver(args.driver_seconds)
     results["live"] = [bench_live(100.0, args.live_seconds), bench_live(266.67, args.live_seconds)]
     results["replay"] = bench_replay(args.quick)
+    (HERE / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     text = _markdown(machine, results)
     (HERE / "results.md").write_text(text)
-    (HERE / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     print(text)
     print(f"written: {HERE / 'results.md'}, {HERE / 'results.json'}")
     return 0
