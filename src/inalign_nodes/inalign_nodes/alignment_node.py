@@ -40,7 +40,6 @@ from inalign_nodes.conversions import (
 from inalign_nodes.node_support import (
     JUMP_BACK_S,
     LATCHED_QOS,
-    SENSOR_QOS,
     MagPairing,
     ParameterUpdates,
     QosEvents,
@@ -49,6 +48,7 @@ from inalign_nodes.node_support import (
     fmt3,
     run_nodes,
     steady_timer,
+    subscribe_sensors,
     xyz,
 )
 
@@ -96,21 +96,7 @@ class AlignmentNode(Node):
             event_callbacks=self.events.publisher(),
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        # The magnetometer subscription first: see MagPairing.
-        self.create_subscription(
-            MagneticField,
-            "imu/mag",
-            self._on_mag,
-            SENSOR_QOS,
-            event_callbacks=self.events.subscription(),
-        )
-        self.create_subscription(
-            Imu,
-            "imu/data_raw",
-            self._on_imu,
-            SENSOR_QOS,
-            event_callbacks=self.events.subscription(),
-        )
+        subscribe_sensors(self, self._on_imu, self._on_mag, self.events)
         self.create_service(Trigger, "alignment/restart", self._on_restart)
         steady_timer(self, self.publish_diagnostics)
         cfg = self.aligner.config

@@ -36,6 +36,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
+from sensor_msgs.msg import Imu, MagneticField
 
 from inalign_core.types import FloatArray
 from inalign_nodes.params import ParameterFileError, ParamSpec, check_value, resolve
@@ -346,3 +347,19 @@ def run_nodes(
             node.destroy_node()
         try_shutdown()
     return 0
+
+
+def subscribe_sensors(
+    node: Node,
+    on_imu: Callable[[Any], None],
+    on_mag: Callable[[Any], None],
+    events: QosEvents,
+) -> None:
+    """imu/mag, then imu/data_raw, with sensor-data QoS (the order matters: see MagPairing)."""
+    subscription = events.subscription
+    node.create_subscription(
+        MagneticField, "imu/mag", on_mag, SENSOR_QOS, event_callbacks=subscription()
+    )
+    node.create_subscription(
+        Imu, "imu/data_raw", on_imu, SENSOR_QOS, event_callbacks=subscription()
+    )

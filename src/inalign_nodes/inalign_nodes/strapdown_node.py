@@ -45,7 +45,6 @@ from inalign_nodes.node_support import (
     JUMP_BACK_S,
     LATCHED_QOS,
     OUTPUT_QOS,
-    SENSOR_QOS,
     MagPairing,
     ParameterUpdates,
     QosEvents,
@@ -54,6 +53,7 @@ from inalign_nodes.node_support import (
     fmt3,
     run_nodes,
     steady_timer,
+    subscribe_sensors,
     xyz,
 )
 
@@ -131,21 +131,7 @@ class StrapdownNode(Node):
             Imu, "imu/data", OUTPUT_QOS, event_callbacks=self.events.publisher()
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        # The magnetometer subscription first: see MagPairing.
-        self.create_subscription(
-            MagneticField,
-            "imu/mag",
-            self._on_mag,
-            SENSOR_QOS,
-            event_callbacks=self.events.subscription(),
-        )
-        self.create_subscription(
-            Imu,
-            "imu/data_raw",
-            self._on_imu,
-            SENSOR_QOS,
-            event_callbacks=self.events.subscription(),
-        )
+        subscribe_sensors(self, self._on_imu, self._on_mag, self.events)
         self.create_subscription(
             Imu,
             "alignment/result",
