@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
-import resource
 import shutil
 import subprocess
 import sys
@@ -45,17 +45,32 @@ def _machine() -> dict[str, str]:
     }
 
 
-def _run(args: list[str]) -> tuple[float, float, str]:
-    """Wall time (s), peak RSS of the child (MiB) and stdout of a command."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+# Runs `inalign` and reports the process's own peak memory (ru_maxrss of the children is the
+# largest of all of them so far, not this one's).
+_CLI_WITH_PEAK = (
+    "import resource, sys\n"
+    "from inalign_nodes import cli\n"
+    "code = cli.main(sys.argv[1:])\n"
+    "print(f'peak_kib={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}', file=sys.stderr)\n"
+    "sys.exit(code)\n"
+)
+
+
+def _run(args: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
+    """Wall time (s), peak RSS (MiB) and stdout of an `inalign` command (args after it)."""
     start = time.perf_counter()
-    done = subprocess.run(args, capture_output=True, text=True, check=False)
+    done = subprocess.run(
+        [sys.executable, "-c", _CLI_WITH_PEAK, *args],
+        capture_output=True,
+        text=True,
+        check=False,
+        env={**os.environ, **(env or {})},
+    )
     wall = time.perf_counter() - start
     if done.returncode not in (0, 2):
-        raise RuntimeError(f"{' '.join(args)} failed: {done.stderr.strip()}")
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    # ru_maxrss of children is the largest of them so far: run the small case first.
-    return wall, max(peak, before) / 1024.0, done.stdout
+        raise RuntimeError(f"inalign {' '.join(args)} failed: {done.stderr.strip()}")
+    peak = [line for line in done.stderr.splitlines() if line.startswith("peak_kib=")]
+    return wall, int(peak[-1].split("=")[1]) / 1024.0, done.stdout
 
 
 def _simulated_bag(name: str, duration_s: float) -> Path:
@@ -100,30 +115,46 @@ def read_floor(bag: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
+def _has_numba() -> bool:
+    from inalign_core import strapdown
+
+    return strapdown.compiled_kernel() is not None
+
+
 def bench_replay(quick: bool) -> dict[str, Any]:
     long_s = 600.0 if quick else 3600.0
     short = _simulated_bag("static_pendulum_10min", 600.0)
     long = _simulated_bag(f"static_pendulum_{int(long_s)}s", long_s)
-    floor_s, samples = read_floor(long)
-    out = {}
-    for name, bag in (("short", short), ("long", long)):
+    # One replay to compile numba's kernel into its cache, so the runs below load it.
+    if _has_numba():
+        _run(["replay", str(short), "-o", str(TMP / "replay_warm"), "--overwrite"])
+    runs = {}
+    for name, bag, env in (
+        ("short", short, {}),
+        ("long", long, {}),
+        ("long_python", long, {"INALIGN_NO_NUMBA": "1"}),
+    ):
         target = TMP / f"replay_{name}"
         shutil.rmtree(target, ignore_errors=True)
-        wall, peak, _ = _run(
-            [sys.executable, "-m", "inalign_nodes.cli", "replay", str(bag), "-o", str(target)]
-        )
-        out[name] = (wall, peak)
-    wall = out["long"][0]
+        runs[name] = _run(["replay", str(bag), "-o", str(target)], env)
+    # The floor right after the replays, on the same machine state.
+    floor_s, samples = read_floor(long)
+    wall, wall_python = runs["long"][0], runs["long_python"][0]
     return {
         "samples": samples,
         "bag_s": long_s,
         "floor_s": floor_s,
         "floor_samples_per_s": samples / floor_s,
+        "numba": _has_numba(),
         "replay_s": wall,
         "replay_samples_per_s": samples / wall,
         "ratio_to_floor": wall / floor_s,
-        "peak_rss_mib_10min": out["short"][1],
-        "peak_rss_mib_long": out["long"][1],
+        "replay_python_s": wall_python,
+        "replay_python_samples_per_s": samples / wall_python,
+        "ratio_python_to_floor": wall_python / floor_s,
+        "peak_rss_mib_10min": runs["short"][1],
+        "peak_rss_mib_long": runs["long"][1],
+        "peak_rss_mib_long_python": runs["long_python"][1],
     }
 
 
@@ -265,7 +296,7 @@ def bench_core() -> dict[str, float]:
     def strapdown() -> object:
         return integrate_rates(start, sim.stamps, sim.gyro_rad_s, sim.accel_m_s2)
 
-    def navigator(rate: float) -> Callable[[], object]:
+    def navigator(config: NavConfig) -> Callable[[], object]:
         def run() -> object:
             init = NavInitialState(
                 stamp_s=float(sim.stamps[0]),
@@ -277,8 +308,8 @@ def bench_core() -> dict[str, float]:
                 gyro_bias_cov=1e-6,
                 accel_bias_cov=1e-3,
             )
-            nav = Navigator(init, NoiseModel.gx2(), NavConfig(filter_rate_hz=rate))
-            return nav.process(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2)
+            nav = Navigator(init, NoiseModel.gx2(), config)
+            return nav.process(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
 
         return run
 
@@ -300,12 +331,51 @@ def bench_core() -> dict[str, float]:
         nav.ekf.reset_state()
         return result
 
-    return {
-        "strapdown_us_per_sample": _per_call_us(strapdown, 1) / n,
-        "navigator_100hz_us_per_sample": _per_call_us(navigator(100.0), 1) / n,
-        "navigator_10hz_us_per_sample": _per_call_us(navigator(10.0), 1) / n,
-        "zupt_update_us": _per_call_us(update, 2000),
-    }
+    from inalign_core import strapdown as strapdown_module
+
+    session = NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0)
+    out: dict[str, float] = {"zupt_update_us": _per_call_us(update, 2000)}
+    for loop in ("python", "compiled"):
+        if strapdown_module.use_compiled(loop) != (loop == "compiled"):
+            continue  # no numba
+        out[f"strapdown_{loop}_us_per_sample"] = _per_call_us(strapdown, 1) / n
+        out[f"navigator_100hz_{loop}_us_per_sample"] = (
+            _per_call_us(navigator(NavConfig(filter_rate_hz=100.0)), 1) / n
+        )
+        out[f"navigator_session_{loop}_us_per_sample"] = _per_call_us(navigator(session), 1) / n
+    strapdown_module.use_compiled("auto")
+    out.update(_numba_start_up())
+    return out
+
+
+_NUMBA_START = """
+import time
+import numpy as np
+t0 = time.perf_counter()
+import numba
+t1 = time.perf_counter()
+from inalign_core import strapdown
+kernel = strapdown.compiled_kernel()
+state = np.zeros(22)
+state[0] = 1.0
+corrections = np.r_[np.zeros(6), np.ones(6)]
+kernel(state, np.r_[np.zeros(6), 0.01], 0, 1, np.zeros(10), 0, False, corrections, np.zeros(9))
+t2 = time.perf_counter()
+print(t1 - t0, t2 - t1)
+"""
+
+
+def _numba_start_up() -> dict[str, float]:
+    """Seconds to import numba and to get the kernel at its first call (cache warm)."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return {}
+    done = subprocess.run(
+        [sys.executable, "-c", _NUMBA_START], capture_output=True, text=True, check=True
+    )
+    imported, first_call = (float(v) for v in done.stdout.split())
+    return {"numba_import_s": imported, "numba_first_call_s": first_call}
 
 
 def bench_driver(seconds: float) -> list[dict[str, Any]]:
@@ -333,6 +403,7 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
     ]
     replay = results.get("replay")
     if replay:
+        loop = "numba kernel" if replay["numba"] else "plain Python (numba not installed)"
         lines += [
             "## Replay (full mode, simulated static-pendulum at 100 Hz)",
             "",
@@ -342,10 +413,14 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             f"| read-only floor | {replay['floor_s']:.1f} s ({replay['floor_samples_per_s']:,.0f}"
             " samples/s) | rosbags AnyReader reads and deserialises /imu/data_raw + /imu/mag |",
             f"| replay | {replay['replay_s']:.1f} s ({replay['replay_samples_per_s']:,.0f}"
-            " samples/s) | `inalign replay BAG -o OUT` wall time, start-up included |",
+            f" samples/s) | `inalign replay BAG -o OUT` wall time, start-up included; {loop} |",
             f"| ratio to floor | {replay['ratio_to_floor']:.2f} | replay / floor (target <= 2) |",
+            f"| replay, plain Python | {replay['replay_python_s']:.1f} s "
+            f"({replay['replay_python_samples_per_s']:,.0f} samples/s), ratio "
+            f"{replay['ratio_python_to_floor']:.2f} | the same with `INALIGN_NO_NUMBA=1` |",
             f"| peak memory, 10 min bag | {replay['peak_rss_mib_10min']:.0f} MiB | ru_maxrss |",
-            f"| peak memory, long bag | {replay['peak_rss_mib_long']:.0f} MiB | ru_maxrss |",
+            f"| peak memory, long bag | {replay['peak_rss_mib_long']:.0f} MiB "
+            f"({replay['peak_rss_mib_long_python']:.0f} MiB without numba) | ru_maxrss |",
             "",
         ]
     core = results.get("core")
@@ -353,16 +428,32 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
         lines += [
             "## Core cost per sample (60 s simulated pendulum, 100 Hz)",
             "",
-            "| figure | µs |",
-            "|---|---|",
-            f"| strapdown (`integrate_rates`) per sample | {core['strapdown_us_per_sample']:.1f} |",
-            "| Navigator, covariance at 100 Hz, per sample | "
-            f"{core['navigator_100hz_us_per_sample']:.1f} |",
-            "| Navigator, covariance at 10 Hz, per sample | "
-            f"{core['navigator_10hz_us_per_sample']:.1f} |",
-            f"| one zero-velocity update (gated Joseph form) | {core['zupt_update_us']:.1f} |",
+            "| figure | plain Python µs | numba µs |",
+            "|---|---|---|",
+        ]
+        for key, text in (
+            ("strapdown", "strapdown (`integrate_rates`) per sample"),
+            ("navigator_100hz", "Navigator, covariance at 100 Hz throughout, per sample"),
+            (
+                "navigator_session",
+                "Navigator as navigation runs it (covariance at 10 Hz moving), per sample",
+            ),
+        ):
+            python = core.get(f"{key}_python_us_per_sample", math.nan)
+            compiled = core.get(f"{key}_compiled_us_per_sample", math.nan)
+            lines.append(f"| {text} | {python:.1f} | {compiled:.1f} |")
+        lines += [
+            f"| one zero-velocity update (gated Joseph form) | {core['zupt_update_us']:.1f} | |",
             "",
         ]
+        if "numba_import_s" in core:
+            lines += [
+                f"numba start-up: import {core['numba_import_s']:.2f} s, kernel at its first "
+                f"call {core['numba_first_call_s']:.2f} s (from numba's cache; compiling it "
+                "the first time takes a few seconds more). By default the kernel is loaded "
+                "only after 50,000 samples in plain Python.",
+                "",
+            ]
     driver = results.get("driver")
     if driver:
         lines += [

@@ -108,7 +108,7 @@ def correct_attitude(q_enu_flu: FloatArray, phi_rad: FloatArray) -> FloatArray:
     -------
     (4,) corrected, normalised attitude
     """
-    px, py, pz = float(phi_rad[0]), float(phi_rad[1]), float(phi_rad[2])
+    px, py, pz = np.asarray(phi_rad, dtype=np.float64).tolist()
     t2 = px * px + py * py + pz * pz
     if t2 < 1e-8:
         # Series of cos(t/2) and sin(t/2)/t (truncation below 1e-22).
@@ -119,7 +119,7 @@ def correct_attitude(q_enu_flu: FloatArray, phi_rad: FloatArray) -> FloatArray:
         dw = math.cos(0.5 * t)
         k = math.sin(0.5 * t) / t
     dx, dy, dz = k * px, k * py, k * pz
-    w, x, y, z = (float(c) for c in q_enu_flu)
+    w, x, y, z = np.asarray(q_enu_flu, dtype=np.float64).tolist()
     r = [
         dw * w - dx * x - dy * y - dz * z,
         dw * x + dx * w + dy * z - dz * y,
@@ -146,7 +146,7 @@ def feed_back(x: FloatArray, state: CorrectedState) -> None:
     n = x.shape[0]
     if n not in (N_BASE, N_WITH_SCALE):
         raise EkfError(f"error state must have 15 or 21 entries, got {n}")
-    de, dn, du = float(x[POS.start]), float(x[POS.start + 1]), float(x[POS.start + 2])
+    de, dn, du = x[POS].tolist()
     sl = math.sin(state.lat_rad)
     w2 = 1.0 - earth.E2 * sl * sl
     rn = earth.A / math.sqrt(w2)
@@ -173,8 +173,8 @@ def _spd_inverse(S: FloatArray, name: str) -> FloatArray:
             raise EkfError(f"measurement {name!r}: innovation variance {s} is not positive")
         return np.array([[1.0 / s]])
     if m == 3:
-        a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
-        d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+        rows: list[list[float]] = S.tolist()
+        (a, b, c), (_, d, e), (_, _, f) = rows
         c00 = d * f - e * e
         c01 = c * e - b * f
         c02 = b * e - c * d

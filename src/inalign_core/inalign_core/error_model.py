@@ -43,7 +43,9 @@ the reference it is tested against.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -71,6 +73,24 @@ BiasModel = Literal["random_walk", "gauss_markov"]
 # Normal-gravity parameters of TR8350.2 eq. 4-1 and 4-3: Somigliana's k and m = ω²a²b/GM.
 _K_SOMIGLIANA = earth.B * earth.GAMMA_P / (earth.A * earth.GAMMA_E) - 1.0
 _M_GRAV = earth.OMEGA_E**2 * earth.A**2 * earth.B / earth.GM
+
+
+# (row, column) of the scalar entries of F, in the order ErrorModel.system_matrix lists them.
+_F_ENTRIES = (
+    (6, 7), (6, 8), (7, 6), (7, 8), (8, 6), (8, 7),
+    (6, 4), (7, 3), (8, 3),
+    (7, 1), (8, 1), (6, 2), (7, 2), (8, 2),
+    (3, 7), (3, 8), (4, 6), (4, 8), (5, 6), (5, 7),
+    (3, 3), (3, 4), (3, 5),
+    (4, 3), (4, 4), (4, 5),
+    (5, 3), (5, 4),
+    (3, 1), (4, 1), (5, 1),
+    (3, 2), (4, 2), (5, 2),
+    (0, 3), (1, 4), (2, 5),
+    (0, 0), (0, 1), (0, 2),
+    (1, 1), (1, 2),
+    (9, 9), (10, 10), (11, 11), (12, 12), (13, 13), (14, 14),
+)  # fmt: skip
 
 
 class ErrorModelError(ValueError):
@@ -218,14 +238,15 @@ class ErrorModel:
         if scale_factors:
             self._qc_const[GYRO_SCALE, GYRO_SCALE] = np.diag(noise.gyro_scale_rw_sqrt_s**2)
             self._qc_const[ACCEL_SCALE, ACCEL_SCALE] = np.diag(noise.accel_scale_rw_sqrt_s**2)
+        self._f_index = np.ravel_multi_index(np.array(_F_ENTRIES).T, (n, n))
         self._gyro_isotropic = bool(np.all(self._gyro_white == self._gyro_white[0]))
         self._accel_isotropic = bool(np.all(self._accel_white == self._accel_white[0]))
 
     def system_matrix(
         self,
         C_enu_flu: FloatArray,
-        f_enu_m_s2: FloatArray,
-        v_enu_m_s: FloatArray,
+        f_enu_m_s2: FloatArray | Sequence[float],
+        v_enu_m_s: FloatArray | Sequence[float],
         lat_rad: float,
         h_m: float,
         *,
@@ -278,36 +299,13 @@ class ErrorModel:
         #   -ve tan/rnh^2]
 
         # Attitude: phi' = -[w_in x] phi + m_av dv + (m_ie_p + m_en_p) dpos - C_nb dbg.
-        F[6, 7], F[6, 8] = a2, -a1
-        F[7, 6], F[7, 8] = -a2, a0
-        F[8, 6], F[8, 7] = a1, -a0
-        F[6, 4] = -1.0 / rmh
-        F[7, 3] = 1.0 / rnh
-        F[8, 3] = tl / rnh
         p_n1 = -om * sl / rmh
         p_n2 = om * cl / rmh
         e_n2 = ve / (cl * cl * rnh * rmh)
         e_u0, e_u1, e_u2 = vn / (rmh * rmh), -ve / (rnh * rnh), -ve * tl / (rnh * rnh)
-        F[7, 1] = p_n1
-        F[8, 1] = p_n2 + e_n2
-        F[6, 2], F[7, 2], F[8, 2] = e_u0, e_u1, e_u2
-        F[ATT, GYRO_BIAS] = -C_enu_flu
-
         # Velocity: dv' = [f x] phi + ([v x] m_av - [b x]) dv + [v x](2 m_ie_p + m_en_p) dpos
         #   + dg + C_nb dba.
-        F[3, 7], F[3, 8] = -fu, fn
-        F[4, 6], F[4, 8] = fu, -fe
-        F[5, 6], F[5, 7] = -fn, fe
-        F[3, 3], F[3, 4], F[3, 5] = (vn * tl - vu) / rnh, b2, -b1
-        F[4, 3], F[4, 4], F[4, 5] = -ve * tl / rnh - b2, -vu / rmh, b0
-        F[5, 3], F[5, 4] = ve / rnh + b1, vn / rmh - b0
         n11, n21 = 2.0 * p_n1, 2.0 * p_n2 + e_n2
-        F[3, 1] = -vu * n11 + vn * n21
-        F[4, 1] = -ve * n21
-        F[5, 1] = ve * n11
-        F[3, 2] = -vu * e_u1 + vn * e_u2
-        F[4, 2] = vu * e_u0 - ve * e_u2
-        F[5, 2] = -vn * e_u0 + ve * e_u1
         # Normal gravity gradient: g_U = -g(lat, h), so dg_U = -dg/dlat dlat - dg/dh dh.
         ks = 1.0 + _K_SOMIGLIANA * sl * sl
         g0 = earth.GAMMA_E * ks / math.sqrt(w2)
@@ -316,23 +314,32 @@ class ErrorModel:
             + 6.0 * h_m / earth.A**2
         )
         dg0_dlat = g0 * 2.0 * sl * cl * (_K_SOMIGLIANA / ks + 0.5 * earth.E2 / w2)
-        F[5, 1] -= dg0_dlat / rmh
-        F[5, 2] -= dg_dh
-        F[VEL, ACCEL_BIAS] = C_enu_flu
-
         # Position (metres in ENU): dN = rmh dlat, dE = rnh cos(lat) dlon, dU = dh; drn is
         # d(rn)/d(lat) (the same term in rm cancels in the north row).
         drn = rn * earth.E2 * sl * cl / w2
-        F[0, 3] = F[1, 4] = F[2, 5] = 1.0
-        F[0, 0] = vu / rnh + vn * (drn / rnh - tl) / rmh
-        F[0, 1] = ve * (tl - drn / rnh) / rmh
-        F[0, 2] = -ve / rnh
-        F[1, 1] = vu / rmh
-        F[1, 2] = -vn / rmh
-
-        # Bias dynamics (zero for the random-walk model).
-        F[9, 9], F[10, 10], F[11, 11] = self._gyro_decay
-        F[12, 12], F[13, 13], F[14, 14] = self._accel_decay
+        gd, ad = self._gyro_decay, self._accel_decay
+        # The entries in the order of _F_INDEX (one assignment: this runs at the filter rate).
+        F.flat[self._f_index] = [
+            # attitude rows 6..8
+            a2, -a1, -a2, a0, a1, -a0,
+            -1.0 / rmh, 1.0 / rnh, tl / rnh,
+            p_n1, p_n2 + e_n2, e_u0, e_u1, e_u2,
+            # velocity rows 3..5
+            -fu, fn, fu, -fe, -fn, fe,
+            (vn * tl - vu) / rnh, b2, -b1,
+            -ve * tl / rnh - b2, -vu / rmh, b0,
+            ve / rnh + b1, vn / rmh - b0,
+            -vu * n11 + vn * n21, -ve * n21, ve * n11 - dg0_dlat / rmh,
+            -vu * e_u1 + vn * e_u2, vu * e_u0 - ve * e_u2, -vn * e_u0 + ve * e_u1 - dg_dh,
+            # position rows 0..2
+            1.0, 1.0, 1.0,
+            vu / rnh + vn * (drn / rnh - tl) / rmh, ve * (tl - drn / rnh) / rmh, -ve / rnh,
+            vu / rmh, -vn / rmh,
+            # bias dynamics (zero for the random-walk model)
+            gd[0], gd[1], gd[2], ad[0], ad[1], ad[2],
+        ]  # fmt: skip
+        F[ATT, GYRO_BIAS] = -C_enu_flu
+        F[VEL, ACCEL_BIAS] = C_enu_flu
 
         if self.scale_factors:
             if omega_ib_flu_rad_s is None or f_flu_m_s2 is None:
@@ -402,6 +409,15 @@ class ErrorModel:
         return Q
 
 
+@lru_cache(maxsize=8)
+def _hilbert(m: int) -> FloatArray:
+    """The m x m Hilbert matrix ``1 / (j + k + 1)`` (read-only)."""
+    j = np.arange(float(m))
+    H = 1.0 / (j[:, None] + j[None, :] + 1.0)
+    H.flags.writeable = False
+    return H
+
+
 def discretize(
     F: FloatArray, Qc: FloatArray, dt: float, order: int = 2
 ) -> tuple[FloatArray, FloatArray]:
@@ -453,23 +469,19 @@ def discretize(
         Qd += np.dot(B1, F.T)
         Qd += np.dot(B2, F2.T)
     else:
-        powers = [np.eye(n), F]
-        for _ in range(2, order + 1):
-            powers.append(np.dot(powers[-1], F))
-        fact = [math.factorial(j) for j in range(order + 1)]
-        Phi = np.eye(n)
-        for j in range(1, order + 1):
-            Phi += powers[j] * (dt**j / fact[j])
-        # A_j = F^j Qc; then Qd = sum_k (sum_j c_jk A_j) (F^k)^T.
-        a = [Qc]
-        for j in range(1, order + 1):
-            a.append(np.dot(powers[j], Qc))
-        Qd = np.zeros((n, n))
-        for k in range(order + 1):
-            inner = np.zeros((n, n))
-            for j in range(order + 1):
-                inner += a[j] * (dt ** (j + k + 1) / (fact[j] * fact[k] * (j + k + 1)))
-            Qd += inner if k == 0 else np.dot(inner, powers[k].T)
+        # G_j = (F dt)^j / j!, so F^j Qc F^kT dt^(j+k+1) / (j! k! (j+k+1)) = dt G_j Qc G_k^T
+        # / (j+k+1): the coefficients form a Hilbert matrix, and the double sum is three
+        # matrix products over the stacked powers.
+        G = np.empty((order + 1, n, n))
+        G[0] = np.eye(n)
+        np.multiply(F, dt, out=G[1])
+        for k in range(2, order + 1):
+            np.dot(G[k - 1], G[1], out=G[k])
+            G[k] *= 1.0 / k
+        Phi = G.sum(axis=0)
+        B = np.dot(_hilbert(order + 1), np.matmul(G, Qc).reshape(order + 1, n * n))
+        Qd = np.matmul(B.reshape(order + 1, n, n), G.transpose(0, 2, 1)).sum(axis=0)
+        Qd *= dt
     Qd += Qd.T
     Qd *= 0.5
     return Phi, Qd

@@ -12,8 +12,17 @@ Covariance propagation between filter epochs uses one step over the whole interv
 system matrix is built from the attitude averaged between the two epochs and the specific
 force averaged over the interval, and discretised by the Van Loan series (order 2 up to
 50 ms, order 3 up to 1 s, the exact Van Loan solution beyond). While moving, a lower
-``moving_filter_rate_hz`` may be used. The attitude covariance is that of the phi angle
+``moving_filter_rate_hz`` may be used; an interval never mixes rest and motion (a change of
+the static flag closes it). The covariances published with each sample are the last epoch's
+carried over to the sample with that epoch's system matrix (second order, positive
+definite), the body-frame twist resolved with the sample's own attitude: at 10 Hz their
+standard deviations stay within about 1 % (pose) and 5 % (twist) of a filter at the IMU
+rate on a pendulum swing (see the tests). The attitude covariance is that of the phi angle
 (rotation-vector error about the ENU axes).
+
+The per-sample work is one loop on plain floats (:func:`inalign_core.strapdown.mechanize`,
+compiled by numba when it is installed, with the same numbers); the filter runs only at
+its epochs, and the outputs are built for a whole batch at once.
 
 Two details keep the covariance honest at rest. The system matrix uses the known specific
 force (gravity) and rate (Earth rate) instead of the measured ones: measured noise used as a
@@ -28,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +48,18 @@ from inalign_core.imu import NoiseModel
 from inalign_core.rotation import quat_conjugate, quat_rotate, quat_to_dcm, skew
 from inalign_core.strapdown import Strapdown
 from inalign_core.types import FloatArray
+
+
+class _Epoch(NamedTuple):
+    """What the outputs need from a filter epoch (they hold until the next one)."""
+
+    P: FloatArray  # (n, n) error-state covariance after the epoch's updates
+    dt: float  # the sample interval (white gyro noise of the published rate)
+    gyro_bias: list[float]
+    gyro_scale: list[float]
+    stamp_s: float
+    F: FloatArray  # (n, n) system matrix and (n, n) noise density of the epoch's step:
+    Qc: FloatArray  # they carry P to the samples until the next epoch
 
 
 class NavigationError(ValueError):
@@ -129,7 +151,10 @@ class NavConfig:
     moving_filter_rate_hz : covariance propagation (and magnetometer update) rate while
         not static, or None for ``filter_rate_hz``. Without ZUPT/ZARU nothing needs the
         covariance at the IMU rate, and one longer step (order-3 series) is as accurate
-        and far cheaper on long replays.
+        and far cheaper on long replays. Between epochs the published covariance is
+        extrapolated from the last epoch: 10 Hz keeps it within a few per cent of the
+        IMU-rate filter on a pendulum swing, 2 Hz does not (the specific force turns too
+        much within an interval).
     zupt_when_static, zaru_when_static, position_hold_when_static : aiding applied while
         the caller's static flag is set (position hold keeps the position where the unit
         came to rest)
@@ -241,9 +266,9 @@ class NavStats:
     mag_unusable: int = 0
 
 
-def _dcm(q: FloatArray) -> FloatArray:
+def _dcm(q: FloatArray | list[float]) -> FloatArray:
     """``C_enu_flu`` of a unit quaternion, on scalars (``rotation.quat_to_dcm`` for one)."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = q.tolist() if isinstance(q, np.ndarray) else q
     return np.array(
         [
             [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
@@ -251,6 +276,34 @@ def _dcm(q: FloatArray) -> FloatArray:
             [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
         ]
     )
+
+
+def _covariance_series(records: list[_Epoch]) -> FloatArray:
+    """Coefficients ``M_i`` of ``P(tau) = P + sum_{i=1..4} M_i tau^i`` of K epochs, (4, K, 144).
+
+    ``P(tau) = Phi P Phi^T + Qc tau`` with the second-order ``Phi = I + A tau + B tau^2``
+    (``A = F``, ``B = F^2 / 2``): ``Phi P Phi^T = P + (AP + PA^T) tau + (BP + PB^T + APA^T)
+    tau^2 + (BPA^T + APB^T) tau^3 + BPB^T tau^4``, positive definite like P. Only the first
+    12 states (position, velocity, phi, gyro bias) are formed: ``[i, k]`` holds epoch k's
+    flattened 12 x 12 ``M_(i+1)``.
+    """
+    A = np.stack([r.F for r in records])
+    P = np.stack([r.P for r in records])
+    A12 = A[:, :12, :]
+    A12t = np.swapaxes(A12, 1, 2)
+    B12 = 0.5 * (A12 @ A)
+    AP = A12 @ P
+    BP = B12 @ P
+    BPAt = BP @ A12t
+    AP12 = AP[:, :, :12]
+    BP12 = BP[:, :, :12]
+    out = np.empty((4, len(records), 12, 12))
+    out[0] = AP12 + np.swapaxes(AP12, 1, 2)
+    out[0] += np.stack([r.Qc[:12, :12] for r in records])
+    out[1] = BP12 + np.swapaxes(BP12, 1, 2) + AP @ A12t
+    out[2] = BPAt + np.swapaxes(BPAt, 1, 2)
+    out[3] = BP @ np.swapaxes(B12, 1, 2)
+    return out.reshape(4, len(records), 144)
 
 
 def _as_series(a: npt.ArrayLike, n: int, name: str) -> FloatArray:
@@ -320,19 +373,32 @@ class Navigator:
         self._last_dt = 0.0
         # Accumulators over the current filter interval.
         self._acc_dt = 0.0
-        self._acc_fn = [0.0, 0.0, 0.0]
-        self._acc_dtheta_raw = [0.0, 0.0, 0.0]
-        self._acc_dv_raw = [0.0, 0.0, 0.0]
+        # ENU specific force times dt (3), raw angle increments (3), raw velocity
+        # increments (3), summed over the interval.
+        self._acc = [0.0] * 9
         self._C_prev_epoch = _dcm(q0)
         self._last_mag_stamp = -math.inf
         # Latest usable magnetometer reading of the current filter interval.
         self._pending_mag: list[float] | None = None
         self._was_static = False
+        # Static flag of the last integrated sample (a flag change closes the interval).
+        self._last_static = False
         self._hold_lla: tuple[float, float, float] | None = None
-        self._F = np.zeros((n, n))
         self.stats = NavStats()
         # (P, q, v, sample dt) at the last filter epoch: the outputs' covariances.
-        self._epoch_record = self._record(q0, self._strapdown.v_enu)
+        # The first interval's system matrix: at rest at the initial state.
+        C0 = _dcm(q0)
+        f0 = np.array([0.0, 0.0, float(earth.gravity(initial.lat_rad, initial.h_m))])
+        F0 = self.model.system_matrix(
+            C0,
+            f0,
+            self._strapdown.v_enu,
+            float(initial.lat_rad),
+            float(initial.h_m),
+            omega_ib_flu_rad_s=C0.T @ earth.earth_rate_enu(float(initial.lat_rad)),
+            f_flu_m_s2=C0.T @ f0,
+        )
+        self._epoch_record = self._record(self._start_stamp, F0, self.model.noise_density(C0))
         self._g_cache = (math.nan, math.nan, 0.0)
 
     # --- state ---------------------------------------------------------------------------
@@ -459,90 +525,136 @@ class Navigator:
         use_mag = m is not None and self.config.mag_heading
         m_list: list[list[float]] = [] if m is None else m.tolist()
 
-        rec_idx: list[int] = []
-        rec_state: list[FloatArray] = []
-        rec_w: list[list[float]] = []
-        rec_cov: list[int] = []
-        covs = [self._epoch_record]
+        stats = self.stats
         sd = self._strapdown
+        start = self._start_stamp
+        max_gap = self.config.max_gap_s
+        rest_period, moving_period = self._period, self._moving_period
+        # Outputs: the batch index of each accepted sample, its state after the sample
+        # (10 floats each: q, v, lat, lon, h) and the filter epoch whose covariance and
+        # biases hold at it (an index into ``covs``).
+        out_index: list[int] = []
+        states: list[float] = []
+        out_epoch: list[int] = []
+        covs = [self._epoch_record]
+        # Raw increments (7 floats each) not yet integrated: the samples since the last
+        # epoch run through the strapdown in one call, with the same biases.
+        run: list[float] = []
+        prev = self._prev
+        if prev is None:
+            prev_t, prev_w, prev_f = math.nan, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        else:
+            prev_t, prev_w, prev_f = prev
+        have_prev = prev is not None
+        acc_dt = self._acc_dt
+        stamp = sd.stamp_s
+        last_dt = self._last_dt
+        last_static = self._last_static
         for k in range(n):
             if not finite_list[k]:
-                self.stats.non_finite += 1
+                stats.non_finite += 1
                 continue
             tk = t_list[k]
-            if tk < self._start_stamp:
-                self.stats.before_start += 1
+            if tk < start:
+                stats.before_start += 1
                 continue
-            wk, fk = w_list[k], f_list[k]
-            prev = self._prev
-            if prev is not None:
-                dt = tk - prev[0]
+            wk = w_list[k]
+            fk = f_list[k]
+            if have_prev:
+                dt = tk - prev_t
                 if not dt > 0.0:
-                    self.stats.non_monotonic += 1
+                    stats.non_monotonic += 1
                     continue
-                if dt > self.config.max_gap_s:
-                    self.stats.gaps += 1
+                if dt > max_gap:
+                    stats.gaps += 1
+                    if run:
+                        self._run_strapdown(run, states)
+                        run = []
                     # Not integrated: the state is held and the covariance grows over the gap.
-                    self._filter_epoch(self._acc_dt + dt, static=False, mag=None, stamp=tk)
+                    self._acc_dt = acc_dt
+                    self._last_dt = last_dt
+                    self._filter_epoch(acc_dt + dt, static=False, mag=None, stamp=tk)
+                    acc_dt = 0.0
                     covs.append(self._epoch_record)
-                    sd.stamp_s = tk
+                    stamp = tk
+                    states.extend(sd.state_row())
                 else:
-                    self._integrate(prev, wk, fk, dt)
-                    self._last_dt = dt
-                    self._acc_dt += dt
+                    is_static = static_list[k]
+                    if is_static is not last_static and acc_dt > 0.0:
+                        # A filter interval never mixes rest and motion: the samples pending
+                        # since the last epoch get theirs now, before this one (their outputs,
+                        # maybe returned by an earlier call already, stay as they were).
+                        self._run_strapdown(run, states)
+                        run = []
+                        self._acc_dt = acc_dt
+                        self._last_dt = last_dt
+                        self._filter_epoch(
+                            acc_dt, static=last_static, mag=self._pending_mag, stamp=prev_t
+                        )
+                        acc_dt = 0.0
+                        covs.append(self._epoch_record)
+                    last_static = is_static
+                    h = 0.5 * dt
+                    run += (
+                        (prev_w[0] + wk[0]) * h,
+                        (prev_w[1] + wk[1]) * h,
+                        (prev_w[2] + wk[2]) * h,
+                        (prev_f[0] + fk[0]) * h,
+                        (prev_f[1] + fk[1]) * h,
+                        (prev_f[2] + fk[2]) * h,
+                        dt,
+                    )
+                    last_dt = dt
+                    acc_dt += dt
+                    stamp += dt
                     if use_mag and mag_ok_list[k]:
                         self._pending_mag = m_list[k]
-                    period = self._period if static_list[k] else self._moving_period
-                    if self._acc_dt + 0.5 * dt >= period:
+                    if acc_dt + 0.5 * dt >= (rest_period if is_static else moving_period):
+                        self._run_strapdown(run, states)
+                        run = []
+                        self._acc_dt = acc_dt
+                        self._last_dt = last_dt
                         self._filter_epoch(
-                            self._acc_dt, static=static_list[k], mag=self._pending_mag, stamp=tk
+                            acc_dt, static=is_static, mag=self._pending_mag, stamp=tk
                         )
+                        acc_dt = 0.0
                         covs.append(self._epoch_record)
+                        # The sample's output is the state after the epoch's feedback.
+                        states[-10:] = sd.state_row()
             else:
-                sd.stamp_s = tk
-            self._prev = (tk, wk, fk)
-            self.stats.samples += 1
-            rec_idx.append(k)
-            rec_state.append(np.concatenate([sd.q_enu_flu, sd.v_enu, sd.lla]))
-            rec_w.append(self._corrected_gyro(wk))
-            rec_cov.append(len(covs) - 1)
-        return self._outputs(t, rec_idx, rec_state, rec_w, rec_cov, covs)
+                have_prev = True
+                stamp = tk
+                states.extend(sd.state_row())
+            prev_t, prev_w, prev_f = tk, wk, fk
+            out_index.append(k)
+            out_epoch.append(len(covs) - 1)
+        if run:
+            self._run_strapdown(run, states)
+        if have_prev:
+            self._prev = (prev_t, prev_w, prev_f)
+        self._acc_dt = acc_dt
+        self._last_dt = last_dt
+        self._last_static = last_static
+        sd.stamp_s = stamp
+        stats.samples += len(out_index)
+        return self._outputs(t, w, out_index, states, out_epoch, covs)
 
     # --- internals -----------------------------------------------------------------------
 
-    def _corrected_gyro(self, w: list[float]) -> list[float]:
-        bg, sg = self._bg, self._sg
-        return [
-            (w[0] - bg[0]) / (1.0 + sg[0]),
-            (w[1] - bg[1]) / (1.0 + sg[1]),
-            (w[2] - bg[2]) / (1.0 + sg[2]),
-        ]
-
-    def _integrate(
-        self,
-        prev: tuple[float, list[float], list[float]],
-        w: list[float],
-        f: list[float],
-        dt: float,
-    ) -> None:
-        """One strapdown step from the previous sample to this one, with corrected rates."""
-        _, w0, f0 = prev
+    def _run_strapdown(self, run: list[float], states: list[float]) -> None:
+        """Integrate raw increments with the current sensor corrections; states to ``states``."""
         bg, ba, sg, sa = self._bg, self._ba, self._sg, self._sa
-        h = 0.5 * dt
-        dth_raw = [(w0[i] + w[i]) * h for i in range(3)]
-        dv_raw = [(f0[i] + f[i]) * h for i in range(3)]
-        dth = [(dth_raw[i] - bg[i] * dt) / (1.0 + sg[i]) for i in range(3)]
-        dv = [(dv_raw[i] - ba[i] * dt) / (1.0 + sa[i]) for i in range(3)]
-        self._strapdown.update(np.array(dth), np.array(dv), dt)
-        fe, fn, fu = self._strapdown.specific_force_enu.tolist()
-        acc = self._acc_fn
-        acc[0] += fe * dt
-        acc[1] += fn * dt
-        acc[2] += fu * dt
-        a_th, a_v = self._acc_dtheta_raw, self._acc_dv_raw
-        for i in range(3):
-            a_th[i] += dth_raw[i]
-            a_v[i] += dv_raw[i]
+        corrections = [
+            *bg,
+            *ba,
+            1.0 + sg[0],
+            1.0 + sg[1],
+            1.0 + sg[2],
+            1.0 + sa[0],
+            1.0 + sa[1],
+            1.0 + sa[2],
+        ]
+        self._strapdown.integrate_raw(run, corrections, self._acc, states)
 
     def _filter_epoch(
         self, T: float, *, static: bool, mag: list[float] | None, stamp: float
@@ -550,39 +662,43 @@ class Navigator:
         """Propagate the covariance over ``T`` seconds, then apply the aiding and feed back."""
         cfg = self.config
         sd = self._strapdown
-        q = sd.q_enu_flu
-        v = sd.v_enu
-        lat, lon, h = sd.lat_rad, sd.lon_rad, sd.h_m
-        C_now = _dcm(q)
-        C_mean = 0.5 * (C_now + self._C_prev_epoch)
+        row = sd.state_row()
+        v = row[4:7]
+        lat, lon, h = row[7], row[8], row[9]
+        C_now = _dcm(row[0:4])
+        C_mean = C_now + self._C_prev_epoch
+        C_mean *= 0.5
         T_acc = self._acc_dt
-        if T_acc > 0.0:
-            inv = 1.0 / T_acc
-            f_n = np.array(self._acc_fn) * inv
-            w_b_raw = np.array(self._acc_dtheta_raw) * inv
-            f_b_raw = np.array(self._acc_dv_raw) * inv
-        else:
-            # A gap right after an epoch: no samples in the interval.
-            f_n = sd.specific_force_enu
-            w_b_raw = np.zeros(3)
-            f_b_raw = C_now.T @ f_n
+        acc = self._acc
         if static:
             # At rest the true specific force is the reaction to gravity and the true rate
             # Earth rate. The measured ones carry sensor noise (and the attitude error);
             # used as known coefficients (f x phi, diag(w) ds) they would make heading and
             # scale factors look observable from noise, which they are not.
-            f_n = np.array([0.0, 0.0, self._gravity(lat, h)])
+            f_n: FloatArray | list[float] = [0.0, 0.0, self._gravity(lat, h)]
+        elif T_acc > 0.0:
+            inv = 1.0 / T_acc
+            f_n = [acc[0] * inv, acc[1] * inv, acc[2] * inv]
+        else:
+            # A gap right after an epoch: no samples in the interval.
+            f_n = sd.specific_force_enu
+        # Mean raw rate and specific force (FLU) over the interval.
+        if T_acc > 0.0:
+            inv = 1.0 / T_acc
+            w_b_raw = np.array(acc[3:6]) * inv
+            f_b_raw = np.array(acc[6:9]) * inv
+        else:
+            w_b_raw = np.zeros(3)
+            f_b_raw = C_now.T @ sd.specific_force_enu
         if not cfg.scale_factors:
             w_b = f_b = None
         elif static:
             w_b = C_mean.T @ earth.earth_rate_enu(lat)
-            f_b = C_mean.T @ f_n
+            f_b = C_mean.T @ np.asarray(f_n)
         else:
             w_b = (w_b_raw - np.array(self._bg)) / (1.0 + np.array(self._sg))
             f_b = (f_b_raw - np.array(self._ba)) / (1.0 + np.array(self._sa))
-        F = self.model.system_matrix(
-            C_mean, f_n, v, lat, h, omega_ib_flu_rad_s=w_b, f_flu_m_s2=f_b, out=self._F
-        )
+        F = self.model.system_matrix(C_mean, f_n, v, lat, h, omega_ib_flu_rad_s=w_b, f_flu_m_s2=f_b)
         Qc = self.model.noise_density(C_mean)
         if T <= 0.05:
             Phi, Qd = em.discretize(F, Qc, T, order=2)
@@ -594,22 +710,20 @@ class Navigator:
         self.stats.filter_steps += 1
         self._C_prev_epoch = C_now
         self._acc_dt = 0.0
-        self._acc_fn = [0.0, 0.0, 0.0]
-        self._acc_dtheta_raw = [0.0, 0.0, 0.0]
-        self._acc_dv_raw = [0.0, 0.0, 0.0]
+        self._acc[:] = [0.0] * 9
 
         if static and not self._was_static:
             self._hold_lla = (lat, lon, h)
         self._was_static = static
         use_mag = mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9
         if not (static or use_mag):
-            self._epoch_record = self._record(q, v)
+            self._epoch_record = self._record(stamp, F, Qc)
             return
 
         n = self.model.n_states
         state = ekf.CorrectedState(
-            q_enu_flu=q,
-            v_enu_m_s=v,
+            q_enu_flu=np.array(row[0:4]),
+            v_enu_m_s=np.array(v),
             lat_rad=lat,
             lon_rad=lon,
             h_m=h,
@@ -670,14 +784,16 @@ class Navigator:
             else:
                 apply(meas)
         if changed:
-            sd.set_state(state.q_enu_flu, state.v_enu_m_s, state.lat_rad, state.lon_rad, state.h_m)
+            sd.set_filter_state(
+                state.q_enu_flu, state.v_enu_m_s, state.lat_rad, state.lon_rad, state.h_m
+            )
             self._bg = state.gyro_bias_rad_s.tolist()
             self._ba = state.accel_bias_m_s2.tolist()
             if cfg.scale_factors:
                 self._sg = state.gyro_scale.tolist()
                 self._sa = state.accel_scale.tolist()
             self._C_prev_epoch = _dcm(state.q_enu_flu)
-        self._epoch_record = self._record(state.q_enu_flu, state.v_enu_m_s)
+        self._epoch_record = self._record(stamp, F, Qc)
 
     def _gravity(self, lat: float, h: float) -> float:
         """Normal gravity, recomputed only when the position has moved (about 1e-9 relative)."""
@@ -702,32 +818,58 @@ class Navigator:
             ]
         )
 
-    def _record(
-        self, q: FloatArray, v: FloatArray
-    ) -> tuple[FloatArray, FloatArray, FloatArray, float]:
-        """What the output covariances need from a filter epoch (P is never modified in place)."""
+    def _record(self, stamp: float, F: FloatArray, Qc: FloatArray) -> _Epoch:
+        """What the outputs need from a filter epoch (P is never modified in place)."""
         dt = self._last_dt if self._last_dt > 0.0 else self._period
-        return (self.ekf.P, q, v, dt)
+        return _Epoch(self.ekf.P, dt, self._bg, self._sg, stamp, F, Qc)
 
     def _output_covariances(
-        self, records: list[tuple[FloatArray, FloatArray, FloatArray, float]]
+        self,
+        records: list[_Epoch],
+        sel: npt.NDArray[np.intp],
+        stamps: FloatArray,
+        q: FloatArray,
+        v: FloatArray,
     ) -> tuple[FloatArray, FloatArray]:
-        """Pose (position, phi) and body-twist covariances of filter epochs, (K, 6, 6) each."""
-        P = np.stack([r[0] for r in records])
-        q = np.stack([r[1] for r in records])
-        v = np.stack([r[2] for r in records])
-        dt = np.array([r[3] for r in records])
-        k = P.shape[0]
-        idx = np.r_[0:3, 6:9]
-        pose = P[:, idx[:, None], idx[None, :]]
+        """Pose (position, phi) and body-twist covariances at N samples, (N, 6, 6) each.
+
+        ``sel`` (N,) picks each sample's filter epoch, ``stamps`` (N,) s, ``q`` (N, 4) and
+        ``v`` (N, 3) are the samples' stamps, attitude and velocity. A sample after its
+        epoch gets the epoch's covariance carried over the ``tau`` seconds in between with
+        the epoch's system matrix, ``Phi P Phi^T + Qc tau`` with ``Phi = I + F tau + F^2
+        tau^2 / 2`` (:func:`_covariance_series`); the body-frame twist covariance is resolved
+        with each sample's own attitude.
+        """
+        P = np.stack([r.P for r in records])
+        dt = np.array([r.dt for r in records])
+        tau = stamps - np.array([r.stamp_s for r in records])[sel]
+        # Only the states the outputs need: position, velocity, phi, gyro bias.
+        P_out = P[:, :12, :12][sel]
+        later = np.flatnonzero(tau > 0.0)
+        if later.size:
+            epochs, inverse = np.unique(sel[later], return_inverse=True)
+            series = _covariance_series([records[e] for e in epochs.tolist()])
+            # Horner in tau, element by element: a sample's numbers do not depend on which
+            # other samples share the call (the chunking of the input).
+            x = tau[later][:, None]
+            grown = np.take(series[3], inverse, axis=0)
+            grown *= x
+            for i in (2, 1, 0):
+                grown += np.take(series[i], inverse, axis=0)
+                grown *= x
+            P_out[later] += grown.reshape(-1, 12, 12)
+        pose_index = np.r_[0:3, 6:9]
+        pose = P_out[:, pose_index[:, None], pose_index[None, :]]
+        # v_b = C_bn v has the error C_bn (dv - [v x] phi); omega_b the residual gyro bias:
+        # the twist depends on the velocity, attitude and gyro-bias errors (states 3..11).
+        k = q.shape[0]
         C_bn = np.swapaxes(quat_to_dcm(q), 1, 2)
-        # v_b = C_bn v has the error C_bn (dv - [v x] phi); omega_b the residual gyro bias.
-        J = np.zeros((k, 6, self.model.n_states))
-        J[:, 0:3, em.VEL] = C_bn
-        J[:, 0:3, em.ATT] = -C_bn @ skew(v)
-        J[:, 3, 9] = J[:, 4, 10] = J[:, 5, 11] = 1.0
-        twist = J @ P @ np.swapaxes(J, 1, 2)
-        white = self._gyro_white_var[None, :] / dt[:, None]
+        J = np.zeros((k, 6, 9))
+        J[:, 0:3, 0:3] = C_bn
+        J[:, 0:3, 3:6] = -C_bn @ skew(v)
+        J[:, 3, 6] = J[:, 4, 7] = J[:, 5, 8] = 1.0
+        twist = J @ P_out[:, 3:12, 3:12] @ np.swapaxes(J, 1, 2)
+        white = self._gyro_white_var[None, :] / dt[sel, None]
         twist[:, 3:6, 3:6] += white[:, :, None] * np.eye(3)[None, :, :]
         twist = 0.5 * (twist + np.swapaxes(twist, 1, 2))
         return pose, twist
@@ -735,30 +877,36 @@ class Navigator:
     def _outputs(
         self,
         t: FloatArray,
-        rec_idx: list[int],
-        rec_state: list[FloatArray],
-        rec_w: list[list[float]],
-        rec_cov: list[int],
-        covs: list[tuple[FloatArray, FloatArray, FloatArray, float]],
+        w: FloatArray,
+        out_index: list[int],
+        states: list[float],
+        out_epoch: list[int],
+        covs: list[_Epoch],
     ) -> NavOutput:
-        k = len(rec_idx)
-        states = np.array(rec_state, dtype=np.float64).reshape(k, 10)
-        q = states[:, 0:4]
-        v = states[:, 4:7]
-        lla = states[:, 7:10]
+        k = len(out_index)
+        rows = np.array(states, dtype=np.float64).reshape(k, 10)
+        q = rows[:, 0:4]
+        v = rows[:, 4:7]
+        lla = rows[:, 7:10]
+        index = np.array(out_index, dtype=np.intp)
+        sel = np.array(out_epoch, dtype=np.intp)
+        # Gyro readings corrected with the biases (and scale factors) of their epoch.
+        bg = np.array([r.gyro_bias for r in covs], dtype=np.float64).reshape(-1, 3)
+        sg = np.array([r.gyro_scale for r in covs], dtype=np.float64).reshape(-1, 3)
+        w_corr = (w[index] - bg[sel]) / (1.0 + sg[sel])
         q_bn = quat_conjugate(q)
         v_b = quat_rotate(q_bn, v)
         w_in = earth.earth_rate_enu(lla[:, 0]) + earth.transport_rate_enu(lla[:, 0], lla[:, 2], v)
-        omega_b = np.array(rec_w, dtype=np.float64).reshape(k, 3) - quat_rotate(q_bn, w_in)
-        pose_stack, twist_stack = self._output_covariances(covs)
-        sel = np.array(rec_cov, dtype=np.intp)
+        omega_b = w_corr - quat_rotate(q_bn, w_in)
+        stamps = t[index]
+        pose_cov, twist_cov = self._output_covariances(covs, sel, stamps, q, v)
         return NavOutput(
-            stamp_s=t[np.array(rec_idx, dtype=np.intp)] if k else np.zeros(0),
+            stamp_s=stamps,
             q_enu_flu=q,
             pos_enu_m=earth.lla_to_enu(lla, self.lla0) if k else np.zeros((0, 3)),
             vel_enu_m_s=v,
             vel_body_m_s=v_b,
             omega_body_rad_s=omega_b,
-            pose_cov=pose_stack[sel],
-            twist_cov=twist_stack[sel],
+            pose_cov=pose_cov,
+            twist_cov=twist_cov,
         )

@@ -26,8 +26,12 @@ Python on floats (no array allocation per sample), so a batch runs at a few µs 
 
 from __future__ import annotations
 
+import importlib
 import math
+import os
+from collections.abc import Callable, MutableSequence, Sequence
 from dataclasses import dataclass, replace
+from math import cos, sin, sqrt
 
 import numpy as np
 import numpy.typing as npt
@@ -267,6 +271,25 @@ class Strapdown:
         # s[10:13]: last acceleration (midpoint extrapolation), s[13:19]: previous increments,
         # s[19:22]: last mean specific force in ENU.
 
+    def set_filter_state(
+        self, q_enu_flu: FloatArray, v_enu: FloatArray, lat_rad: float, lon_rad: float, h_m: float
+    ) -> None:
+        """:meth:`set_state` without the input checks, for a corrected state from the filter.
+
+        ``q_enu_flu`` (4,) and ``v_enu`` (3,) are float64 arrays; the attitude is normalised
+        as in :meth:`set_state`.
+        """
+        s = self._s
+        s[0:4] = (q_enu_flu / float(np.linalg.norm(q_enu_flu))).tolist()
+        s[4:7] = v_enu.tolist()
+        s[7] = float(lat_rad)
+        s[8] = float(lon_rad)
+        s[9] = float(h_m)
+
+    def state_row(self) -> list[float]:
+        """``q(4), v_enu(3), lat, lon, h`` as 10 floats (a new list)."""
+        return self._s[0:10]
+
     @property
     def state(self) -> NavState:
         """Current state as a :class:`NavState` (copies)."""
@@ -405,6 +428,33 @@ class Strapdown:
         _integrate(self._s, row, None, self.hold_height)
         self.stamp_s = t
 
+    def integrate_raw(
+        self,
+        flat: list[float],
+        corrections: list[float],
+        sums: list[float],
+        record: list[float] | None = None,
+    ) -> None:
+        """Advance through raw increments, removing bias and scale factor on the way.
+
+        The per-sample path of the Navigator: no checks and no arrays. :attr:`stamp_s` is
+        left to the caller.
+
+        Parameters
+        ----------
+        flat : ``Δθx, Δθy, Δθz, Δvx, Δvy, Δvz, dt`` of each increment in turn (raw
+            readings integrated over dt), rad, m/s, s
+        corrections : gyro bias (3, rad/s), accelerometer bias (3, m/s²), 1 + gyro scale
+            factor (3), 1 + accelerometer scale factor (3); the integrated increment is
+            ``(Δθ - b_g dt) / (1 + s_g)`` and the same for Δv
+        sums : 9 floats accumulated in place: ENU specific force times dt (3), raw Δθ (3),
+            raw Δv (3)
+        record : when given, ``q(4), v_enu(3), lat, lon, h`` after each increment are
+            appended to it
+        """
+        if flat:
+            _integrate(self._s, flat, record, self.hold_height, corrections, sums)
+
     def integrate(
         self,
         dtheta_rad: npt.ArrayLike,
@@ -528,32 +578,164 @@ def integrate_rates(
 
 
 def _integrate(
-    s: list[float], flat: list[float], rec: list[float] | None, hold_height: bool
+    s: list[float],
+    flat: list[float],
+    rec: list[float] | None,
+    hold_height: bool,
+    corr: list[float] | None = None,
+    sums: list[float] | None = None,
 ) -> None:
-    """The mechanization loop on plain floats; updates the state list ``s`` in place.
+    """Run the mechanization over a flat list of increments; ``rec`` is extended, if given.
 
-    ``flat`` holds ``Δθx, Δθy, Δθz, Δvx, Δvy, Δvz, dt`` for each increment, one after the
-    other (a flat list avoids one Python object per sample); when ``rec`` is given
-    the 10 values ``q(4), v_enu(3), lat, lon, h`` after each increment are appended to it.
-    ``s`` = [q(4), v_enu(3), lat, lon, h, last acceleration(3), previous Δθ(3),
-    previous Δv(3), last mean specific force ENU(3)].
+    ``corr`` None: the increments are used as they are (no bias, unit scale factors). The
+    compiled kernel runs when numba is there (:func:`compiled_kernel`), else
+    :func:`mechanize`.
     """
-    sqrt, sin, cos = math.sqrt, math.sin, math.cos
-    a_, e2, om, ge, kk = _A, _E2, _OMEGA, _GE, _K
-    gh1, gh2, gh3 = _G_H1, _G_H2, _G_H3
+    n = len(flat) // 7
+    corr = _NO_CORRECTION if corr is None else corr
+    if sums is None:
+        sums = [0.0] * 9
+    compiled = _KERNEL.pick(n) if n else None
+    if compiled is not None:
+        state = np.array(s, dtype=np.float64)
+        acc = np.array(sums, dtype=np.float64)
+        out = np.empty(10 * n)
+        compiled(
+            state,
+            np.array(flat, dtype=np.float64),
+            0,
+            n,
+            out,
+            0,
+            hold_height,
+            np.array(corr, dtype=np.float64),
+            acc,
+        )
+        s[:] = state.tolist()
+        sums[:] = acc.tolist()
+        if rec is not None:
+            rec.extend(out.tolist())
+        return
+    out_list = [0.0] * (10 * n)
+    mechanize(s, flat, 0, n, out_list, 0, hold_height, corr, sums)
+    if rec is not None:
+        rec.extend(out_list)
+
+
+_NO_CORRECTION = [0.0] * 6 + [1.0] * 6
+
+
+def mechanize(
+    s: MutableSequence[float],
+    inc: Sequence[float],
+    first: int,
+    last: int,
+    rec: MutableSequence[float],
+    rec_first: int,
+    hold_height: bool,
+    corr: Sequence[float],
+    sums: MutableSequence[float],
+) -> None:
+    """The mechanization loop on scalars; updates the state ``s`` in place.
+
+    Written in the subset of Python that numba compiles (indexing, arithmetic, ``math``),
+    so that one source serves both the plain-Python path (lists) and the optional compiled
+    one (float64 arrays, :func:`compiled_kernel`); the two give the same numbers.
+
+    Parameters
+    ----------
+    s : 22 floats, ``q(4), v_enu(3), lat, lon, h, last acceleration(3), previous Δθ(3),
+        previous Δv(3), last mean specific force ENU(3)``, updated in place
+    inc : increments, 7 per sample: raw ``Δθx, Δθy, Δθz`` (rad), ``Δvx, Δvy, Δvz`` (m/s), dt
+        (s); samples ``first ... last - 1`` are integrated
+    rec : output, 10 per sample: ``q(4), v_enu(3), lat, lon, h`` after each increment,
+        written from sample ``rec_first`` on
+    hold_height : keep the height and zero the vertical velocity
+    corr : gyro bias (3), accel bias (3), 1 + gyro scale (3), 1 + accel scale (3): the
+        increment integrated is ``(Δθ - b_g dt) / (1 + s_g)`` (and the same for Δv)
+    sums : 9 floats accumulated in place: mean ENU specific force times dt (3), raw Δθ (3),
+        raw Δv (3) (what the Navigator's covariance step needs)
+    """
+    a_ = _A
+    e2 = _E2
+    om = _OMEGA
+    ge = _GE
+    kk = _K
+    gh1 = _G_H1
+    gh2 = _G_H2
+    gh3 = _G_H3
     small2 = _SMALL_ANGLE2
-    q0, q1, q2, q3, ve, vn, vu, lat, lon, h = s[0:10]
-    ae, an, au, px, py, pz, ux, uy, uz = s[10:19]
-    fe = fn = fu = 0.0
+    q0 = s[0]
+    q1 = s[1]
+    q2 = s[2]
+    q3 = s[3]
+    ve = s[4]
+    vn = s[5]
+    vu = s[6]
+    lat = s[7]
+    lon = s[8]
+    h = s[9]
+    ae = s[10]
+    an = s[11]
+    au = s[12]
+    px = s[13]
+    py = s[14]
+    pz = s[15]
+    ux = s[16]
+    uy = s[17]
+    uz = s[18]
+    fe = 0.0
+    fn = 0.0
+    fu = 0.0
+    bgx = corr[0]
+    bgy = corr[1]
+    bgz = corr[2]
+    bax = corr[3]
+    bay = corr[4]
+    baz = corr[5]
+    kgx = corr[6]
+    kgy = corr[7]
+    kgz = corr[8]
+    kax = corr[9]
+    kay = corr[10]
+    kaz = corr[11]
+    s_fe = sums[0]
+    s_fn = sums[1]
+    s_fu = sums[2]
+    s_wx = sums[3]
+    s_wy = sums[4]
+    s_wz = sums[5]
+    s_fx = sums[6]
+    s_fy = sums[7]
+    s_fz = sums[8]
     # Radii for the half-step extrapolation of latitude (refreshed at each midpoint).
     sl = sin(lat)
     w2 = 1.0 - e2 * sl * sl
     rm = a_ * (1.0 - e2) / (w2 * sqrt(w2))
     c12 = 1.0 / 12.0
     c6 = 1.0 / 6.0
-    extend = rec.extend if rec is not None else None
-    it = iter(flat)
-    for wx, wy, wz, fx, fy, fz, dt in zip(it, it, it, it, it, it, it, strict=True):
+    r = 10 * rec_first
+    for i in range(first, last):
+        j = 7 * i
+        wx = inc[j]
+        wy = inc[j + 1]
+        wz = inc[j + 2]
+        fx = inc[j + 3]
+        fy = inc[j + 4]
+        fz = inc[j + 5]
+        dt = inc[j + 6]
+        s_wx += wx
+        s_wy += wy
+        s_wz += wz
+        s_fx += fx
+        s_fy += fy
+        s_fz += fz
+        wx = (wx - bgx * dt) / kgx
+        wy = (wy - bgy * dt) / kgy
+        wz = (wz - bgz * dt) / kgz
+        fx = (fx - bax * dt) / kax
+        fy = (fy - bay * dt) / kay
+        fz = (fz - baz * dt) / kaz
         half = 0.5 * dt
         # Midpoint position and velocity, extrapolated with the last acceleration (PSINS).
         vem = ve + ae * half
@@ -667,6 +849,9 @@ def _integrate(
         fe = de * idt
         fn = dn * idt
         fu = du * idt
+        s_fe += fe * dt
+        s_fn += fn * dt
+        s_fu += fu * dt
         ae = fe - (cn * vum - cu * vnm)
         an = fn - (cu * vem - ce * vum)
         au = fu - (ce * vnm - cn * vem) - g
@@ -693,7 +878,111 @@ def _integrate(
         ux = fx
         uy = fy
         uz = fz
-        if extend is not None:
-            extend((q0, q1, q2, q3, ve, vn, vu, lat, lon, h))
-    s[0:10] = [q0, q1, q2, q3, ve, vn, vu, lat, lon, h]
-    s[10:22] = [ae, an, au, px, py, pz, ux, uy, uz, fe, fn, fu]
+        rec[r] = q0
+        rec[r + 1] = q1
+        rec[r + 2] = q2
+        rec[r + 3] = q3
+        rec[r + 4] = ve
+        rec[r + 5] = vn
+        rec[r + 6] = vu
+        rec[r + 7] = lat
+        rec[r + 8] = lon
+        rec[r + 9] = h
+        r += 10
+    s[0] = q0
+    s[1] = q1
+    s[2] = q2
+    s[3] = q3
+    s[4] = ve
+    s[5] = vn
+    s[6] = vu
+    s[7] = lat
+    s[8] = lon
+    s[9] = h
+    s[10] = ae
+    s[11] = an
+    s[12] = au
+    s[13] = px
+    s[14] = py
+    s[15] = pz
+    s[16] = ux
+    s[17] = uy
+    s[18] = uz
+    s[19] = fe
+    s[20] = fn
+    s[21] = fu
+    sums[0] = s_fe
+    sums[1] = s_fn
+    sums[2] = s_fu
+    sums[3] = s_wx
+    sums[4] = s_wy
+    sums[5] = s_wz
+    sums[6] = s_fx
+    sums[7] = s_fy
+    sums[8] = s_fz
+
+
+# Samples integrated by the plain-Python loop before the compiled kernel is loaded: numba's
+# import and cache load take about a second, which pays off only on long runs.
+_COMPILE_AFTER = 50_000
+
+
+class _Kernel:
+    """Which mechanization loop runs: plain Python, or numba's compilation of the same code."""
+
+    def __init__(self) -> None:
+        self.compiled: Callable[..., None] | None = None
+        self.loaded = False
+        self.mode: str = "auto"  # "auto", "python" or "compiled"
+        self.python_samples = 0
+
+    def load(self) -> Callable[..., None] | None:
+        """The compiled kernel (compiled or taken from numba's cache now), or None."""
+        if not self.loaded:
+            self.loaded = True
+            if os.environ.get("INALIGN_NO_NUMBA", "") in ("", "0"):
+                try:
+                    # Optional: inalign_core needs only numpy and scipy.
+                    numba = importlib.import_module("numba")
+                except ImportError:
+                    numba = None
+                if numba is not None:
+                    try:
+                        self.compiled = numba.njit(cache=True, nogil=True)(mechanize)
+                    except RuntimeError:  # no writable cache location: compile every time
+                        self.compiled = numba.njit(nogil=True)(mechanize)
+        return self.compiled
+
+    def pick(self, n: int) -> Callable[..., None] | None:
+        """The compiled kernel for a run of n samples, or None for the plain-Python one."""
+        if self.mode == "python":
+            return None
+        if self.mode == "compiled" or self.loaded:
+            return self.load()
+        self.python_samples += n
+        return self.load() if self.python_samples >= _COMPILE_AFTER else None
+
+
+_KERNEL = _Kernel()
+
+
+def compiled_kernel() -> Callable[..., None] | None:
+    """:func:`mechanize` compiled by numba (float64 arrays for the lists), or None.
+
+    numba is optional; without it (or with ``INALIGN_NO_NUMBA=1`` in the environment) the
+    plain-Python loop runs. Both give the same numbers (the tests compare them bit for
+    bit), so which one runs is a matter of speed only: by default the compiled kernel is
+    loaded once the process has integrated a few tens of thousands of samples.
+    """
+    return _KERNEL.load()
+
+
+def use_compiled(mode: str) -> bool:
+    """Choose the mechanization loop: "auto" (default), "python" or "compiled".
+
+    Returns whether the compiled kernel runs now ("compiled" without numba: False).
+    """
+    if mode not in ("auto", "python", "compiled"):
+        raise ValueError(f"mode must be auto, python or compiled, got {mode!r}")
+    _KERNEL.mode = mode
+    return _KERNEL.pick(0) is not None

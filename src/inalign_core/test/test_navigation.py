@@ -334,23 +334,85 @@ def test_navigation_follows_an_exact_pendulum_swing() -> None:
     )
 
 
-def test_batch_chunks_and_single_steps_give_identical_outputs() -> None:
+@pytest.mark.parametrize(
+    "config",
+    [
+        nav.NavConfig(mag_heading=False),
+        # Covariance at 10 Hz while moving, a rest inside the motion, heading updates.
+        nav.NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0),
+    ],
+    ids=["imu-rate", "moving-10hz"],
+)
+def test_batch_chunks_and_single_steps_give_identical_outputs(config: nav.NavConfig) -> None:
     stamps, gyro, accel, mag, static = _moving_record()
-    whole = _moving_navigator(stamps[0]).process(stamps, gyro, accel, mag, static)
-    chunked = _moving_navigator(stamps[0])
+    static = static.copy()
+    static[702:760] = True
+    whole = _moving_navigator(stamps[0], config).process(stamps, gyro, accel, mag, static)
+    chunked = _moving_navigator(stamps[0], config)
     parts = []
-    edges = [0, 1, 7, 150, 151, 600, 833, len(stamps)]
+    edges = [0, 1, 7, 150, 151, 355, 600, 703, 833, len(stamps)]
     for a, b in itertools.pairwise(edges):
         parts.append(chunked.process(stamps[a:b], gyro[a:b], accel[a:b], mag[a:b], static[a:b]))
-    stepper = _moving_navigator(stamps[0])
+    stepper = _moving_navigator(stamps[0], config)
     steps = [
-        stepper.step(stamps[k], gyro[k], accel[k], mag[k], bool(static[k])) for k in range(700)
+        stepper.step(stamps[k], gyro[k], accel[k], mag[k], bool(static[k])) for k in range(800)
     ]
-    for name in ("q_enu_flu", "pos_enu_m", "vel_enu_m_s", "vel_body_m_s", "pose_cov", "twist_cov"):
+    names = ("q_enu_flu", "pos_enu_m", "vel_enu_m_s", "vel_body_m_s", "omega_body_rad_s")
+    for name in (*names, "pose_cov", "twist_cov"):
         joined = np.concatenate([getattr(p, name) for p in parts])
         np.testing.assert_array_equal(joined, getattr(whole, name))
         stepped = np.concatenate([getattr(s, name) for s in steps if s is not None])
-        np.testing.assert_array_equal(stepped, getattr(whole, name)[:700])
+        np.testing.assert_array_equal(stepped, getattr(whole, name)[:800])
+
+
+def test_covariance_published_between_epochs_while_moving_follows_the_imu_rate_filter() -> None:
+    stamps, gyro, accel, mag, static = _moving_record()
+    moving = ~static
+    reference = _moving_navigator(stamps[0]).process(stamps, gyro, accel, mag, static)
+    at_10_hz = _moving_navigator(
+        stamps[0], nav.NavConfig(mag_heading=False, moving_filter_rate_hz=10.0)
+    ).process(stamps, gyro, accel, mag, static)
+    for name, limit in (("pose_cov", 0.01), ("twist_cov", 0.06)):
+        sd_ref = np.sqrt(np.diagonal(getattr(reference, name), axis1=1, axis2=2))[moving]
+        sd = np.sqrt(np.diagonal(getattr(at_10_hz, name), axis1=1, axis2=2))[moving]
+        # Every sample, not just the epochs: the epoch covariance is carried to each sample
+        # (held, it would be up to 14 % low by the next epoch on this swing).
+        assert np.max(np.abs(sd / sd_ref - 1.0)) < limit, name
+
+
+def test_a_rest_starting_inside_a_moving_interval_gets_no_motion_in_its_zero_rate_update() -> None:
+    # A level unit turning about the vertical at 0.5 rad/s stops at sample 195; the rest
+    # flag (as from a detector, one sample late) comes at 196, in the middle of a 0.1 s
+    # moving interval. The first zero-rate update must average rest samples only.
+    noise = NoiseModel.gx2()
+    rate_hz, n_turn, n = 100.0, 195, 400
+    t = np.arange(n) / rate_hz
+    yaw = 0.5 * np.minimum(t, t[n_turn])
+    turning = np.arange(n) < n_turn
+    w_ie = earth.earth_rate_enu(LAT)
+    gyro = np.column_stack(
+        [
+            np.cos(yaw) * w_ie[0] + np.sin(yaw) * w_ie[1],
+            -np.sin(yaw) * w_ie[0] + np.cos(yaw) * w_ie[1],
+            np.full(n, w_ie[2]) + 0.5 * turning,
+        ]
+    )
+    accel = np.tile([0.0, 0.0, float(earth.gravity(LAT, H))], (n, 1))
+    static = np.arange(n) > n_turn
+    init = _initial(
+        noise,
+        phi0=np.zeros(3),
+        att_sd=np.radians([0.5, 0.5, 2.0]),
+        stamp=0.0,
+        q_true=np.array([1.0, 0.0, 0.0, 0.0]),
+    )
+    navigator = nav.Navigator(
+        init, noise, nav.NavConfig(moving_filter_rate_hz=10.0, mag_heading=False)
+    )
+    navigator.process(t, gyro, accel, None, static)
+    assert navigator.ekf.rejected == {}
+    assert navigator.ekf.accepted["zaru"] == n - n_turn - 1
+    np.testing.assert_allclose(navigator.gyro_bias_rad_s, 0.0, atol=1e-6)
 
 
 def test_one_long_covariance_step_while_moving_matches_steps_at_the_imu_rate() -> None:

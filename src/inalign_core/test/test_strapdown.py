@@ -500,3 +500,90 @@ def test_forget_history_restarts_coning_and_sculling_memory() -> None:
     fresh.integrate(dth[40:], dv[40:], dt[40:])
     np.testing.assert_array_equal(sd.q_enu_flu, fresh.q_enu_flu)
     np.testing.assert_array_equal(sd.v_enu, fresh.v_enu)
+
+
+# --- the optional compiled kernel -----------------------------------------------------------
+
+
+def _kernel_case(seed: int, n: int) -> tuple[list[float], FloatArray, list[float], bool]:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    state = [*(q / np.linalg.norm(q)).tolist(), *rng.normal(0.0, 5.0, 3).tolist()]
+    state += [float(rng.uniform(-1.4, 1.4)), float(rng.uniform(-3.0, 3.0)), 300.0]
+    state += (rng.normal(size=12) * 1e-3).tolist()
+    # Rotations from standstill to fast, so both half-angle branches run.
+    scale = 10.0 ** rng.uniform(-7.0, -1.0, (n, 1))
+    inc = np.column_stack(
+        [
+            rng.normal(size=(n, 3)) * scale,
+            rng.normal(0.0, 0.05, (n, 3)) + np.array([0.0, 0.0, 0.098]),
+            rng.uniform(0.002, 0.03, n),
+        ]
+    )
+    corr = [*(rng.normal(size=6) * 1e-3).tolist(), *(1.0 + rng.normal(size=6) * 1e-3).tolist()]
+    return state, inc, corr, bool(seed % 2)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_mechanization_gives_the_same_numbers_as_the_python_loop(seed: int) -> None:
+    import inalign_core.strapdown as sd_module
+
+    compiled = sd_module.compiled_kernel()
+    if compiled is None:
+        pytest.skip("numba is not installed: only the plain-Python loop exists")
+    state, inc, corr, hold = _kernel_case(seed, 400)
+    s_py, sums_py, rec_py = list(state), [0.0] * 9, [0.0] * (10 * 401)
+    sd_module.mechanize(s_py, inc.ravel().tolist(), 0, 400, rec_py, 1, hold, corr, sums_py)
+    s_nb, sums_nb, rec_nb = np.array(state), np.zeros(9), np.zeros(10 * 401)
+    compiled(s_nb, inc.ravel(), 0, 400, rec_nb, 1, hold, np.array(corr), sums_nb)
+    np.testing.assert_array_equal(s_nb, s_py)
+    np.testing.assert_array_equal(sums_nb, sums_py)
+    np.testing.assert_array_equal(rec_nb, rec_py)
+    assert rec_py[:10] == [0.0] * 10  # written from row rec_first on
+
+
+def test_either_loop_runs_the_strapdown_to_the_same_state() -> None:
+    import inalign_core.strapdown as sd_module
+
+    dth, dv, dt = _random_motion(300, seed=7)
+    q0 = rot.euler_to_quat(0.1, -0.2, 2.0)
+    runs = {}
+    try:
+        for mode in ("python", "compiled"):
+            if not sd_module.use_compiled(mode) and mode == "compiled":
+                pytest.skip("numba is not installed")
+            sd = Strapdown(q0, [1.0, 0.0, 0.0], 0.6, 0.1, 5.0)
+            traj = sd.integrate(dth, dv, dt)
+            runs[mode] = (traj.q_enu_flu, traj.v_enu, traj.lla, sd.specific_force_enu)
+    finally:
+        sd_module.use_compiled("auto")
+    for a, b in zip(runs["python"], runs["compiled"], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_increments_with_bias_and_scale_removed_equal_the_corrected_increments() -> None:
+    dth, dv, dt = _random_motion(200, seed=8)
+    bg, ba = np.array([1e-3, -2e-3, 5e-4]), np.array([0.02, -0.01, 0.03])
+    sg, sa = np.array([1e-3, 0.0, -2e-3]), np.array([0.0, 5e-4, 1e-3])
+    q0 = rot.euler_to_quat(0.3, 0.1, -1.0)
+    corrected = integrate_increments(
+        NavState(q0, np.zeros(3), 0.4, 0.0, 0.0),
+        (dth - bg * dt[:, None]) / (1.0 + sg),
+        (dv - ba * dt[:, None]) / (1.0 + sa),
+        dt,
+    )
+    sd = Strapdown(q0, np.zeros(3), 0.4, 0.0, 0.0)
+    sums = [0.0] * 9
+    record: list[float] = []
+    flat = np.column_stack([dth, dv, dt]).ravel().tolist()
+    sd.integrate_raw(flat, [*bg, *ba, *(1.0 + sg), *(1.0 + sa)], sums, record)
+    rows = np.array(record).reshape(-1, 10)
+    np.testing.assert_array_equal(rows[:, 0:4], corrected.q_enu_flu[1:])
+    np.testing.assert_array_equal(rows[:, 4:7], corrected.v_enu[1:])
+    # The sums are of the raw increments, and of the ENU specific force times dt.
+    np.testing.assert_allclose(sums[3:6], dth.sum(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(sums[6:9], dv.sum(axis=0), rtol=1e-12)
+    v_change = corrected.v_enu[-1] - corrected.v_enu[0]
+    # Velocity change = specific force integral + gravity and Coriolis (here mostly gravity).
+    gravity = float(earth.gravity(0.4, 0.0)) * dt.sum()
+    np.testing.assert_allclose(np.array(sums[0:3]) - [0.0, 0.0, gravity], v_change, atol=2e-3)

@@ -78,3 +78,4 @@ strapdown_node:
     odom_frame_id: odom  # frame of odometry/ins
     base_frame_id: base_link  # child frame of odometry/ins
     buffer_s: 10.0  # IMU samples kept while waiting for a result, s
+    moving_filter_rate_hz: 10.0  # covariance propagation rate while moving (filter_rate_hz applies at rest), Hz

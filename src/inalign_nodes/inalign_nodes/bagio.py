@@ -5,17 +5,30 @@ Reading deserialises nothing message by message: the CDR bytes of `sensor_msgs/I
 messages is decoded as one numpy array (:mod:`inalign_nodes.cdr`). A block whose layout
 differs (big-endian CDR, mixed frame ids) goes through the rosbags deserialiser instead, so
 every message is decoded either way.
+
+For MCAP storage, the usual case (chunked and indexed files whose chunks follow one another
+in time, as rosbag2 and rosbags write them), the messages of the two topics are taken
+straight out of each chunk through the chunk's message index: the chunks rosbags opens, the
+messages it yields, in the order it yields them (by log time, ties in record order), without
+a Python object per record of the other topics. Anything else goes through rosbags'
+message iterator. Writing MCAP, a block of fixed-layout messages becomes its message records
+in one array (:meth:`BagWriter.write_block`): the same bytes the per-message writer produces.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+import struct
+from collections import Counter, defaultdict
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from io import BytesIO
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import (
@@ -27,7 +40,14 @@ from rosbags.interfaces import (
     QosReliability,
     QosTime,
 )
-from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import (
+    CompressionMode,
+    ReaderError,
+    StoragePlugin,
+    Writer,
+    WriterError,
+    storage_mcap,
+)
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -188,21 +208,18 @@ class ImuBagReader:
 
     def blocks(self) -> Iterator[ImuBlock]:
         """The samples in recording order, `block_size` IMU samples at a time."""
-        imu_ids = {c.id for c in self._imu}
-        mag_ids = {c.id for c in self._mag}
         imu_raw: list[bytes | memoryview] = []
         mag_raw: list[bytes | memoryview] = []
         # mag_before[k]: how many IMU messages of this block preceded magnetometer message k
         mag_before: list[int] = []
         try:
-            # Reading every topic and filtering here is faster than rosbags' per-topic merge.
-            for connection, _, raw in self._reader.messages():
-                if connection.id in imu_ids:
+            for is_imu, raw in self._messages():
+                if is_imu:
                     imu_raw.append(raw)
                     if len(imu_raw) == self.block_size:
                         yield self._block(imu_raw, mag_raw, mag_before)
                         imu_raw, mag_raw, mag_before = [], [], []
-                elif connection.id in mag_ids:
+                else:
                     mag_raw.append(raw)
                     mag_before.append(len(imu_raw))
         except (AnyReaderError, ReaderError, OSError, ValueError, KeyError, EOFError) as error:
@@ -211,6 +228,32 @@ class ImuBagReader:
             raise BagError(f"{self.path}: corrupt or truncated recording ({error})") from None
         if imu_raw:
             yield self._block(imu_raw, mag_raw, mag_before)
+
+    def _messages(self) -> Iterator[tuple[bool, bytes | memoryview]]:
+        """(is IMU, CDR bytes) of the IMU and magnetometer messages in recording order."""
+        storages = self._mcap_storages()
+        if storages is not None:
+            for storage in storages:
+                yield from _mcap_messages(storage, self.imu_topic, self.mag_topic)
+            return
+        imu_ids = {c.id for c in self._imu}
+        wanted = [*self._imu, *self._mag]
+        for connection, _, raw in self._reader.messages(connections=wanted):
+            yield connection.id in imu_ids, raw
+
+    def _mcap_storages(self) -> list[storage_mcap.McapReader] | None:
+        """The bag's MCAP files when their chunks can be read directly, else None."""
+        readers = getattr(self._reader, "readers", [])
+        if len(readers) != 1 or not self._reader.is2:
+            return None
+        storage = getattr(readers[0], "storage", None)
+        metadata = getattr(storage, "metadata", None)
+        if getattr(metadata, "compression_mode", None) == "message":
+            return None
+        files = getattr(storage, "storages", [storage])
+        if not files or not all(_mcap_chunks_in_order(f) for f in files):
+            return None
+        return list(files)
 
     def _block(
         self,
@@ -251,6 +294,207 @@ class ImuBagReader:
 
     def has_topic(self, topic: str) -> bool:
         return any(c.topic == topic for c in self._reader.connections)
+
+
+_MESSAGE_OP = 0x05
+_MESSAGE_INDEX_OP = 0x07
+# A message record: opcode (1), record length (8), channel id (2), sequence (4), log time (8),
+# publish time (8), then the message data.
+_MESSAGE_HEADER = 31
+# A chunk record: opcode, length, start and end time, uncompressed size (3 x 8), CRC (4),
+# compression name (4 + len), compressed size (8), then the records.
+_CHUNK_CRC_AT = 9 + 24
+_CHUNK_DATA_AT = 9 + 40
+
+
+def _mcap_chunks_in_order(storage: object) -> bool:
+    """Whether concatenating the chunks of an MCAP file gives rosbags' message order."""
+    if not isinstance(storage, storage_mcap.McapReader) or storage.bio is None:
+        return False
+    chunks = storage.chunks
+    if not chunks:
+        return False  # an unindexed file: rosbags scans it record by record
+    ordered = sorted(chunks, key=lambda c: c.chunk_start_offset)
+    # rosbags merges the chunks by log time, ties by file offset: with the chunks one after
+    # the other in time, that is the file order.
+    return all(a.message_end_time <= b.message_start_time for a, b in pairwise(ordered))
+
+
+def _mcap_index(bio: Any, offset: int, channel: int) -> npt.NDArray[np.uint64]:
+    """(K, 2) log times and in-chunk offsets from a message index record."""
+    bio.seek(offset)
+    head = storage_mcap.read_exact(bio, 15)
+    op, _, channel_id, size = struct.unpack("<BQHI", head)
+    if op != _MESSAGE_INDEX_OP or channel_id != channel or size % 16:
+        raise ReaderError(f"invalid message index record at offset {offset}")
+    data = storage_mcap.read_exact(bio, size)
+    return np.frombuffer(data, dtype="<u8").reshape(-1, 2)
+
+
+def _mcap_messages(
+    storage: storage_mcap.McapReader, imu_topic: str, mag_topic: str | None
+) -> Iterator[tuple[bool, memoryview]]:
+    """(is IMU, data) of one MCAP file's IMU and magnetometer messages, in rosbags' order.
+
+    Each chunk holding either topic (per its message index, as rosbags decides) is read and
+    decompressed once; the records are located through the message index and checked.
+    """
+    imu = {c.id for c in storage.connections if c.topic == imu_topic}
+    mag = {c.id for c in storage.connections if mag_topic and c.topic == mag_topic}
+    bio = storage.bio
+    if bio is None:
+        raise ReaderError("the MCAP file is not open")
+    for chunk in sorted(storage.chunks, key=lambda c: c.chunk_start_offset):
+        parts = [
+            (_mcap_index(bio, chunk.message_index_offsets[cid], cid), cid in imu, cid)
+            for cid in sorted(imu | mag)
+            if chunk.channel_count.get(cid, 0) and cid in chunk.message_index_offsets
+        ]
+        if not parts:
+            continue
+        bio.seek(chunk.chunk_start_offset + _CHUNK_CRC_AT)
+        (crc,) = struct.unpack("<I", storage_mcap.read_exact(bio, 4))
+        bio.seek(chunk.chunk_start_offset + _CHUNK_DATA_AT + len(chunk.compression))
+        raw = storage_mcap.decompress(
+            storage_mcap.read_exact(bio, chunk.compressed_size),
+            chunk.compression,
+            chunk.uncompressed_size,
+            crc,
+        )
+        buf = np.frombuffer(raw, dtype=np.uint8)
+        times = np.concatenate([p[0][:, 0] for p in parts])
+        offsets = np.concatenate([p[0][:, 1] for p in parts]).astype(np.int64)
+        channels = np.concatenate([np.full(len(p[0]), p[2], dtype=np.int64) for p in parts])
+        is_imu = np.concatenate([np.full(len(p[0]), p[1], dtype=bool) for p in parts])
+        if offsets.size and (offsets.min() < 0 or offsets.max() + _MESSAGE_HEADER > buf.size):
+            raise ReaderError("message index points outside its chunk")
+        # The records must be where the index says: a message record of that channel, whose
+        # data ends inside the chunk.
+        fields = buf[offsets[:, None] + np.arange(_MESSAGE_HEADER)[None, :]]
+        lengths = fields[:, 1:9].copy().view("<u8")[:, 0].astype(np.int64)
+        found = fields[:, 9:11].copy().view("<u2")[:, 0]
+        logged = fields[:, 15:23].copy().view("<u8")[:, 0]
+        ends = offsets + 9 + lengths
+        if not (
+            np.all(fields[:, 0] == _MESSAGE_OP)
+            and np.array_equal(found, channels)
+            and np.array_equal(logged, times)
+            and np.all(lengths >= _MESSAGE_HEADER - 9)
+            and np.all(ends <= buf.size)
+        ):
+            raise ReaderError("message index does not match its chunk's records")
+        # rosbags yields a chunk's messages sorted by log time, ties in record order.
+        order = np.lexsort((offsets, times))
+        view = memoryview(raw)
+        starts = (offsets[order] + _MESSAGE_HEADER).tolist()
+        for flag, a, b in zip(is_imu[order].tolist(), starts, ends[order].tolist(), strict=True):
+            yield flag, view[a:b]
+
+
+# rosbags closes an MCAP chunk after the message that takes it past this size.
+_CHUNK_LIMIT = 2**20
+
+
+def _write_mcap_block(
+    writer: Writer,
+    storage: storage_mcap.McapWriter,
+    stamps_ns: npt.NDArray[np.int64],
+    blocks: list[tuple[int, npt.NDArray[np.uint8]]],
+) -> None:
+    """Append message records to rosbags' MCAP writer exactly as ``writer.write`` would.
+
+    Sample k's message of each channel in turn, as (channel id, (N, size) bytes) blocks;
+    the bookkeeping (message index, times, counts, chunk size limit) is rosbags' own.
+    """
+    n = stamps_ns.shape[0]
+    sizes = [_MESSAGE_HEADER + block.shape[1] for _, block in blocks]
+    records = np.empty((n, sum(sizes)), dtype=np.uint8)
+    stamp_bytes = stamps_ns.astype("<u8").view(np.uint8).reshape(n, 8)
+    column = 0
+    for (cid, block), size in zip(blocks, sizes, strict=True):
+        if block.shape[0] != n:
+            raise ValueError(f"expected {n} messages, got {block.shape[0]}")
+        header = struct.pack("<BQHI", _MESSAGE_OP, size - 9, cid, 0)
+        records[:, column : column + 15] = np.frombuffer(header, dtype=np.uint8)
+        records[:, column + 15 : column + 23] = stamp_bytes
+        records[:, column + 23 : column + 31] = stamp_bytes
+        records[:, column + 31 : column + size] = block
+        column += size
+    flat = records.reshape(-1)
+    # Message m (sample m // T, channel m % T) starts at byte starts[m] of ``flat``.
+    per_sample = np.cumsum([0, *sizes])
+    starts = (np.arange(n)[:, None] * per_sample[-1] + per_sample[None, :-1]).reshape(-1)
+    ends = starts + np.tile(sizes, n)
+    channels = [cid for cid, _ in blocks] * n
+    stamps = np.repeat(stamps_ns, len(blocks)).tolist()
+    first = 0
+    total = len(channels)
+    while first < total:
+        chunk = storage.chunk
+        base = chunk.bio.tell()
+        # rosbags writes a message, then closes the chunk if it has grown past the limit.
+        over = np.flatnonzero(base + ends[first:] - starts[first] > _CHUNK_LIMIT)
+        last = first + (int(over[0]) if over.size else total - first - 1)
+        offsets = (base + starts[first : last + 1] - starts[first]).tolist()
+        msgs = chunk.msgs
+        part = stamps[first : last + 1]
+        width = len(blocks)
+        # Message m is of channel m % width: each channel's messages are every width-th.
+        for j in range(min(width, last + 1 - first)):
+            msgs[channels[first + j]].extend(zip(part[j::width], offsets[j::width], strict=True))
+        low, high = min(stamps[first : last + 1]), max(stamps[first : last + 1])
+        chunk.message_start_time = min(low, chunk.message_start_time)
+        chunk.message_end_time = max(high, chunk.message_end_time)
+        storage.message_start_time = min(low, storage.message_start_time)
+        storage.message_end_time = max(high, storage.message_end_time)
+        writer.min_timestamp = min(low, writer.min_timestamp)
+        writer.max_timestamp = max(high, writer.max_timestamp)
+        for cid, written in Counter(channels[first : last + 1]).items():
+            storage.channel_stats[cid] += written
+            writer.counts[cid] += written
+        chunk.bio.write(flat[starts[first] : ends[last]].tobytes())
+        if chunk.bio.tell() > _CHUNK_LIMIT:
+            _close_mcap_chunk(storage)
+        first = last + 1
+
+
+def _close_mcap_chunk(storage: storage_mcap.McapWriter) -> None:
+    """rosbags' ``McapWriter.close_chunk``, with each message index packed in one go."""
+    chunk = storage.chunk
+    size = chunk.bio.tell()
+    compressed = storage.compressor(chunk.bio.getvalue())
+    name = storage.compression.encode()
+    head = struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, size, 0)
+    body = head + struct.pack("<I", len(name)) + name + struct.pack("<Q", len(compressed))
+    bio = storage.bio
+    chunk_start = bio.tell()
+    bio.write(struct.pack("<BQ", 0x06, len(body) + len(compressed)) + body)
+    bio.write(compressed)
+    chunk_end = bio.tell()
+    offsets: list[tuple[int, int]] = []
+    for cid, msgs in chunk.msgs.items():
+        offsets.append((cid, bio.tell()))
+        index = np.array(msgs, dtype="<u8").reshape(-1, 2).tobytes()
+        bio.write(struct.pack("<BQHI", _MESSAGE_INDEX_OP, 6 + len(index), cid, len(index)))
+        bio.write(index)
+    rec = BytesIO()
+    rec.write(
+        struct.pack(
+            "<QQQQI",
+            chunk.message_start_time,
+            chunk.message_end_time,
+            chunk_start,
+            chunk_end - chunk_start,
+            len(offsets) * 10,
+        )
+    )
+    for cid, offset in offsets:
+        rec.write(struct.pack("<HQ", cid, offset))
+    rec.write(struct.pack("<Q", bio.tell() - chunk_end))
+    rec.write(struct.pack("<I", len(name)) + name)
+    rec.write(struct.pack("<QQ", len(compressed), size))
+    storage.chunks.append(rec)
+    storage.chunk = storage_mcap.PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
 
 
 def _vec(v: Any) -> list[float]:
@@ -308,6 +552,43 @@ class BagWriter:
 
     def write_raw(self, topic: str, stamp_s: float, raw: bytes) -> None:
         self._writer.write(self._connections[topic], round(stamp_s * 1e9), raw)
+
+    def write_block(
+        self, stamps_s: npt.ArrayLike, messages: Sequence[tuple[str, npt.NDArray[np.uint8]]]
+    ) -> None:
+        """Write N samples of one or more topics: sample k of each topic in turn, then k + 1.
+
+        Parameters
+        ----------
+        stamps_s : (N,) receive stamps, s (rounded to the nanosecond)
+        messages : (topic, (N, size) CDR bytes, one message per row) per topic
+
+        Equal to calling :meth:`write_raw` for each message in that order (the same bytes
+        in the file); for MCAP storage the records are built as one array.
+        """
+        stamps_ns = np.round(np.asarray(stamps_s, dtype=np.float64).reshape(-1) * 1e9).astype(
+            np.int64
+        )
+        n = stamps_ns.shape[0]
+        if n == 0 or not messages:
+            return
+        storage = self._writer.storage
+        if (
+            not isinstance(storage, storage_mcap.McapWriter)
+            or self._writer.compression_mode == CompressionMode.MESSAGE
+        ):
+            stamps = stamps_ns.tolist()
+            rows = [(self._connections[t], block) for t, block in messages]
+            for k in range(n):
+                for connection, block in rows:
+                    self._writer.write(connection, stamps[k], block[k].tobytes())
+            return
+        _write_mcap_block(
+            self._writer,
+            storage,
+            stamps_ns,
+            [(self._connections[t].id, block) for t, block in messages],
+        )
 
     def set_custom_data(self, key: str, value: str) -> None:
         self._writer.set_custom_data(key, value)

@@ -115,13 +115,16 @@ def decode(
     prefix = bytes(first[12 : lay.values_offset])
     if len(first) != size or prefix != lay.prefix:
         return None
-    for raw in raws:
-        if len(raw) != size or bytes(raw[12 : lay.values_offset]) != prefix:
-            return None
-        if bytes(raw[:4]) != _ENCAPSULATION_LE:
-            return None
+    if any(len(raw) != size for raw in raws):
+        return None
     data = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+    # Every message must carry the same encapsulation header and frame ids as the first.
+    expected = np.frombuffer(_ENCAPSULATION_LE + bytes(first[4:12]) + prefix, dtype=np.uint8)
+    same = data[:, : lay.values_offset] == expected
+    if not (same[:, :4].all() and same[:, 12:].all()):
+        return None
     sec = np.ascontiguousarray(data[:, 4:8]).view("<i4")[:, 0].astype(np.float64)
     nsec = np.ascontiguousarray(data[:, 8:12]).view("<u4")[:, 0].astype(np.float64)
     values = np.ascontiguousarray(data[:, lay.values_offset :]).view("<f8")
     return sec + nsec * 1e-9, values.astype(np.float64), frame_id
+

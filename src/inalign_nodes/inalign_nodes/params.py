@@ -123,7 +123,13 @@ COMMON_PARAMS = (
     ParamSpec(
         "calibration_file", "", "sensor calibration YAML applied first ('' = none)", read_only=True
     ),
-    ParamSpec("filter_rate_hz", 100.0, "EKF rate, Hz", 1.0, 1000.0),
+    ParamSpec(
+        "filter_rate_hz",
+        100.0,
+        "EKF rate at rest (alignment; navigation when still), Hz",
+        1.0,
+        1000.0,
+    ),
     ParamSpec("detector_window_s", 0.2, "static detector window, s", 0.01, 10.0),
     ParamSpec("detector_false_alarm", 1e-3, "static detector false-alarm probability", 1e-12, 0.5),
     ParamSpec("detector_margin", 1.0, "factor on the static detector threshold", 0.1, 1e3),
@@ -167,6 +173,13 @@ STRAPDOWN_PARAMS = (
     ParamSpec("odom_frame_id", "odom", "frame of odometry/ins", read_only=True),
     ParamSpec("base_frame_id", "base_link", "child frame of odometry/ins", read_only=True),
     ParamSpec("buffer_s", 10.0, "IMU samples kept while waiting for a result, s", 0.1, 600.0),
+    ParamSpec(
+        "moving_filter_rate_hz",
+        10.0,
+        "covariance propagation rate while moving (filter_rate_hz applies at rest), Hz",
+        0.1,
+        1000.0,
+    ),
 )
 
 
@@ -310,6 +323,7 @@ def nav_session_config(values: Mapping[str, Any]) -> NavSessionConfig:
         declination_rad=math.radians(values["declination_deg"]),
         use_mag=values["use_mag"],
         filter_rate_hz=values["filter_rate_hz"],
+        moving_filter_rate_hz=values["moving_filter_rate_hz"],
         detector_window_s=values["detector_window_s"],
         detector_false_alarm=values["detector_false_alarm"],
         detector_margin=values["detector_margin"],

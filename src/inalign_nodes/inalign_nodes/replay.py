@@ -178,9 +178,7 @@ class Replay:
             cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
         )
         imu_block = cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu)
-        for k, stamp in enumerate(out.stamp_s.tolist()):
-            writer.write_raw(ODOMETRY_TOPIC, stamp, odom_block[k].tobytes())
-            writer.write_raw(IMU_DATA_TOPIC, stamp, imu_block[k].tobytes())
+        writer.write_block(out.stamp_s, [(ODOMETRY_TOPIC, odom_block), (IMU_DATA_TOPIC, imu_block)])
         self.odometry_messages += len(out)
 
 

@@ -1,14 +1,26 @@
-"""Block decoding of IMU bags agrees with rosbags' deserialiser; bad bags fail clearly."""
+"""Block I/O of bags agrees with rosbags (its deserialiser, iterator, writer); bad bags fail."""
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
-from inalign_nodes.bagio import IMU_TYPE, MAG_TYPE, BagError, BagWriter, ImuBagReader, typestore
+from inalign_nodes import cdr
+from inalign_nodes.bagio import (
+    IMU_TYPE,
+    MAG_TYPE,
+    BagError,
+    BagWriter,
+    ImuBagReader,
+    ImuBlock,
+    typestore,
+)
+
+ODOM = "nav_msgs/msg/Odometry"
 
 SHARED_BROAD = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real" / "broad"
 
@@ -149,3 +161,115 @@ def test_writer_refuses_to_overwrite_a_recording(tmp_path: Path) -> None:
     _write_bag(tmp_path / "bag", 3, "mcap")
     with pytest.raises(BagError, match="exists already"):
         BagWriter(tmp_path / "bag")
+
+
+def _generic_blocks(path: Path, block_size: int) -> tuple[list[ImuBlock], dict[str, object]]:
+    """The blocks as rosbags' own message iterator yields them (the fast path switched off)."""
+    reader = ImuBagReader(path, block_size=block_size)
+    reader._mcap_storages = lambda: None  # type: ignore[method-assign]
+    with reader:
+        blocks = list(reader.blocks())
+    return blocks, vars(reader.counts)
+
+
+@pytest.mark.parametrize("compression", [None, "zstd"])
+def test_mcap_chunks_read_directly_give_what_rosbags_yields(
+    tmp_path: Path, compression: str | None
+) -> None:
+    path = tmp_path / "bag"
+    if compression is None:
+        truth = _write_bag(path, 3000, "mcap", mag_every=3)
+    else:
+        # Chunk compression through rosbags' own writer, with a third topic in between.
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+        rng = np.random.default_rng(4)
+        truth = {"gyro": rng.normal(size=(3000, 3))}
+        writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        with writer:
+            store = typestore()
+            imu = writer.add_connection("/imu/data_raw", IMU_TYPE, typestore=store)
+            mag = writer.add_connection("/imu/mag", MAG_TYPE, typestore=store)
+            other = writer.add_connection("/other", MAG_TYPE, typestore=store)
+            for i in range(3000):
+                stamp = 1000.0 + i / 100.0
+                ns = round(stamp * 1e9)
+                field = np.full(3, float(i))
+                msg = _imu(stamp, truth["gyro"][i], np.array([0.0, 0.0, 9.8]))
+                writer.write(imu, ns, store.serialize_cdr(msg, IMU_TYPE))
+                writer.write(other, ns, store.serialize_cdr(_mag(stamp, -field), MAG_TYPE))
+                if i % 2:
+                    writer.write(mag, ns, store.serialize_cdr(_mag(stamp, field), MAG_TYPE))
+    reader = ImuBagReader(path, block_size=700)
+    assert reader._mcap_storages() is not None, "the direct path applies to this file"
+    with reader:
+        fast = list(reader.blocks())
+        counts = vars(reader.counts)
+    generic, generic_counts = _generic_blocks(path, 700)
+    assert counts == generic_counts
+    assert [len(b) for b in fast] == [len(b) for b in generic]
+    for a, b in zip(fast, generic, strict=True):
+        for name in ("stamps", "gyro_rad_s", "accel_m_s2", "mag_t"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(np.concatenate([b.gyro_rad_s for b in fast]), truth["gyro"])
+
+
+def test_a_message_index_that_does_not_match_its_chunk_is_a_corrupt_recording(
+    tmp_path: Path,
+) -> None:
+    _write_bag(tmp_path / "bag", 3000, "mcap")
+    storage = next((tmp_path / "bag").glob("*.mcap"))
+    data = bytearray(storage.read_bytes())
+    # The first message record of the first chunk: its opcode (0x05) right after the
+    # schema and channel records. Overwrite the opcode of the first IMU message.
+    with ImuBagReader(tmp_path / "bag") as reader:
+        files = reader._mcap_storages()
+        assert files is not None
+        chunk = files[0].chunks[0]
+        offset = next(iter(chunk.message_index_offsets.values()))
+    # In-chunk offset of that channel's first message, from its index (uncompressed chunk).
+    index_first = int.from_bytes(data[offset + 15 + 8 : offset + 15 + 16], "little")
+    data[chunk.chunk_start_offset + 9 + 40 + index_first] = 0x06
+    storage.write_bytes(bytes(data))
+    with (
+        pytest.raises(BagError, match="corrupt"),
+        ImuBagReader(tmp_path / "bag") as reader,
+    ):
+        for _ in reader.blocks():
+            pass
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_block_writes_store_the_same_bytes_as_message_by_message_writes(
+    tmp_path: Path, storage: str
+) -> None:
+    # 12 000 samples of two topics cross rosbags' chunk size limit several times.
+    n = 12_000
+    rng = np.random.default_rng(5)
+    stamps = 1000.0 + np.arange(n) / 100.0 + rng.normal(0.0, 1e-4, n)
+    odom = cdr.encode(cdr.layout(ODOM, "odom", "base_link"), stamps, rng.normal(size=(n, 85)))
+    imu = cdr.encode(cdr.layout(IMU_TYPE, "imu_link"), stamps, rng.normal(size=(n, 37)))
+    digests = []
+    for blocks in (False, True):
+        path = tmp_path / "bag"
+        with BagWriter(path, storage=storage) as writer:
+            writer.add_topic("/latched", IMU_TYPE, latched=True)
+            writer.add_topic("/odometry/ins", ODOM)
+            writer.add_topic("/imu/data", IMU_TYPE)
+            writer.write_raw("/latched", float(stamps[0]), imu[0].tobytes())
+            if blocks:
+                for a in range(0, n, 4096):
+                    part = slice(a, a + 4096)
+                    writer.write_block(
+                        stamps[part], [("/odometry/ins", odom[part]), ("/imu/data", imu[part])]
+                    )
+            else:
+                for k in range(n):
+                    writer.write_raw("/odometry/ins", float(stamps[k]), odom[k].tobytes())
+                    writer.write_raw("/imu/data", float(stamps[k]), imu[k].tobytes())
+        digests.append({f.name: f.read_bytes() for f in sorted(path.iterdir())})
+        shutil.rmtree(path)
+    assert digests[0].keys() == digests[1].keys()
+    for name in digests[0]:
+        assert digests[0][name] == digests[1][name], name
