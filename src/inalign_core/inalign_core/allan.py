@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import brentq
 
 from inalign_core import imu
 from inalign_core.types import FloatArray
@@ -307,6 +306,8 @@ def gauss_markov_from_minimum(
     if share <= _white_share_at_minimum(x_hi):
         x = x_hi
     else:
+        from scipy.optimize import brentq  # here: scipy.optimize takes 0.4 s to import
+
         x = float(
             brentq(lambda t: _white_share_at_minimum(t) - share, _X_IDENTIFIABLE, x_hi, xtol=1e-10)
         )

@@ -51,7 +51,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy import optimize
 
 from inalign_core import earth
 from inalign_core.types import FloatArray
@@ -449,6 +448,8 @@ def multi_position(
         def residual(p: FloatArray) -> FloatArray:
             matrix = _matrix_from(p[3:], symmetric)
             return np.asarray(np.linalg.norm((a - p[:3]) @ matrix.T, axis=1) - g)
+
+        from scipy import optimize  # here: it takes 0.4 s to import
 
         sol = optimize.least_squares(residual, start, method="lm", xtol=1e-14, ftol=1e-14)
         jac = np.asarray(sol.jac, dtype=np.float64).copy()

@@ -232,6 +232,26 @@ def _reference(lla0: npt.ArrayLike) -> tuple[float, float, float]:
     return float(ref[0]), float(ref[1]), float(ref[2])
 
 
+class EnuFrame:
+    """The local ENU frame at a reference point, for many conversions to it.
+
+    Parameters
+    ----------
+    lla0 : array_like, shape (3,), reference point ``[lat_rad, lon_rad, h_m]``
+    """
+
+    def __init__(self, lla0: npt.ArrayLike) -> None:
+        lat0, lon0, h0 = _reference(lla0)
+        self._origin_ecef = lla_to_ecef(lat0, lon0, h0)
+        self._c_ecef_enu = _c_ecef_enu(lat0, lon0)
+
+    def from_lla(self, lla: npt.ArrayLike) -> FloatArray:
+        """ENU coordinates (..., 3) m of geodetic points (..., 3) ``[lat_rad, lon_rad, h_m]``."""
+        pts = _as_vectors(lla, "lla")
+        d = lla_to_ecef(pts[..., 0], pts[..., 1], pts[..., 2]) - self._origin_ecef
+        return _f64(d @ self._c_ecef_enu)
+
+
 def lla_to_enu(lla: npt.ArrayLike, lla0: npt.ArrayLike) -> FloatArray:
     """Coordinates of geodetic points in the local ENU frame at ``lla0``.
 
@@ -244,10 +264,7 @@ def lla_to_enu(lla: npt.ArrayLike, lla0: npt.ArrayLike) -> FloatArray:
     -------
     ndarray, shape (..., 3), ``[east, north, up]`` m
     """
-    pts = _as_vectors(lla, "lla")
-    lat0, lon0, h0 = _reference(lla0)
-    d = lla_to_ecef(pts[..., 0], pts[..., 1], pts[..., 2]) - lla_to_ecef(lat0, lon0, h0)
-    return _f64(d @ _c_ecef_enu(lat0, lon0))
+    return EnuFrame(lla0).from_lla(lla)
 
 
 def enu_to_lla(enu_m: npt.ArrayLike, lla0: npt.ArrayLike) -> FloatArray:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-import scipy.stats
+import scipy.special
 
 from inalign_core import earth
 from inalign_core.aiding import Measurement
@@ -164,6 +164,11 @@ def feed_back(x: FloatArray, state: CorrectedState) -> None:
         state.accel_scale = state.accel_scale + x[ACCEL_SCALE]
 
 
+def _chi2_ppf(probability: float, dof: int) -> float:
+    """Chi-square quantile, ``2 P^-1(dof / 2, p)`` (scipy.stats takes a second to import)."""
+    return 2.0 * float(scipy.special.gammaincinv(0.5 * dof, probability))
+
+
 def _spd_inverse(S: FloatArray, name: str) -> FloatArray:
     """Inverse of a small symmetric positive definite matrix (closed form up to 3x3)."""
     m = S.shape[0]
@@ -231,9 +236,7 @@ class ErrorStateEkf:
         self.P: FloatArray = 0.5 * (P + P.T)
         self.x: FloatArray = np.zeros(self.n_states)
         self.gate_probability = gate_probability
-        self._thresholds = {
-            m: float(scipy.stats.chi2.ppf(gate_probability, m)) for m in range(1, 7)
-        }
+        self._thresholds = {m: _chi2_ppf(gate_probability, m) for m in range(1, 7)}
         self._eye = np.eye(self.n_states)
         self.accepted: dict[str, int] = {}
         self.rejected: dict[str, int] = {}
@@ -242,7 +245,7 @@ class ErrorStateEkf:
     def gate_threshold(self, dim: int) -> float:
         """Chi-square quantile for a measurement of dimension ``dim``."""
         if dim not in self._thresholds:
-            self._thresholds[dim] = float(scipy.stats.chi2.ppf(self.gate_probability, dim))
+            self._thresholds[dim] = _chi2_ppf(self.gate_probability, dim)
         return self._thresholds[dim]
 
     def predict(self, Phi: FloatArray, Qd: FloatArray) -> None:

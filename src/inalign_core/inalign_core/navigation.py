@@ -357,6 +357,8 @@ class Navigator:
             stamp_s=float(initial.stamp_s),
         )
         self.lla0 = np.array([initial.lat_rad, initial.lon_rad, initial.h_m], dtype=np.float64)
+        self._enu = earth.EnuFrame(self.lla0)
+        self._series_cache: tuple[_Epoch, FloatArray] | None = None
         self._start_stamp = float(initial.stamp_s)
         self._bg = [float(v) for v in initial.gyro_bias_rad_s]
         self._ba = [float(v) for v in initial.accel_bias_m_s2]
@@ -426,7 +428,7 @@ class Navigator:
     @property
     def pos_enu_m(self) -> FloatArray:
         """Current position in the ENU frame at the start point, (3,) m."""
-        return earth.lla_to_enu(self._strapdown.lla, self.lla0)
+        return self._enu.from_lla(self._strapdown.lla)
 
     @property
     def gyro_bias_rad_s(self) -> FloatArray:
@@ -818,6 +820,20 @@ class Navigator:
             ]
         )
 
+    def _series(self, records: list[_Epoch]) -> FloatArray:
+        """:func:`_covariance_series` of the records; one epoch's is kept for the next call.
+
+        Sample by sample (the strapdown node), every call until the next epoch needs the
+        series of the same epoch.
+        """
+        cached = self._series_cache
+        if len(records) == 1 and cached is not None and cached[0] is records[0]:
+            return cached[1]
+        series = _covariance_series(records)
+        if len(records) == 1:
+            self._series_cache = (records[0], series)
+        return series
+
     def _record(self, stamp: float, F: FloatArray, Qc: FloatArray) -> _Epoch:
         """What the outputs need from a filter epoch (P is never modified in place)."""
         dt = self._last_dt if self._last_dt > 0.0 else self._period
@@ -848,7 +864,7 @@ class Navigator:
         later = np.flatnonzero(tau > 0.0)
         if later.size:
             epochs, inverse = np.unique(sel[later], return_inverse=True)
-            series = _covariance_series([records[e] for e in epochs.tolist()])
+            series = self._series([records[e] for e in epochs.tolist()])
             # Horner in tau, element by element: a sample's numbers do not depend on which
             # other samples share the call (the chunking of the input).
             x = tau[later][:, None]
@@ -903,7 +919,7 @@ class Navigator:
         return NavOutput(
             stamp_s=stamps,
             q_enu_flu=q,
-            pos_enu_m=earth.lla_to_enu(lla, self.lla0) if k else np.zeros((0, 3)),
+            pos_enu_m=self._enu.from_lla(lla) if k else np.zeros((0, 3)),
             vel_enu_m_s=v,
             vel_body_m_s=v_b,
             omega_body_rad_s=omega_b,

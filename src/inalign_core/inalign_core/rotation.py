@@ -158,10 +158,20 @@ def quat_rotate(q: npt.ArrayLike, v: npt.ArrayLike) -> FloatArray:
     """
     q = _as_vectors(q, 4, "q")
     v = _as_vectors(v, 3, "v")
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    # v + 2w (u x v) + 2 u x (u x v), on components (np.cross costs more than the sums).
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return np.stack(
+        [
+            vx + w * tx + (y * tz - z * ty),
+            vy + w * ty + (z * tx - x * tz),
+            vz + w * tz + (x * ty - y * tx),
+        ],
+        axis=-1,
+    )
 
 
 def quat_to_dcm(q: npt.ArrayLike) -> FloatArray:

@@ -89,7 +89,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import signal, special
+from scipy import special
 
 from inalign_core import earth
 from inalign_core.imu import STANDARD_GRAVITY_M_S2, Calibration, NoiseModel
@@ -1155,6 +1155,8 @@ class _BiasProcess:
                 zi = np.zeros((1, 3))
             else:
                 zi = self.phi * self.gm_prev[None]
+            from scipy import signal  # here: scipy.signal takes half a second to import
+
             gm = np.asarray(
                 signal.lfilter([1.0], [1.0, -self.phi], w, axis=0, zi=zi)[0], dtype=np.float64
             )

@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special
 
 from inalign_core.imu import STANDARD_GRAVITY_M_S2, ImuSample, NoiseModel
 from inalign_core.types import FloatArray
@@ -245,7 +245,9 @@ def glrt_threshold(window: int, false_alarm: float) -> float:
         raise StaticDetectorError(f"window must be >= 2, got {window}")
     if not 0.0 < false_alarm < 1.0:
         raise StaticDetectorError(f"false_alarm must be in (0, 1), got {false_alarm}")
-    return float(stats.chi2.isf(false_alarm, 6 * window - 2)) / window
+    # The chi-square upper quantile through the regularised gamma function (scipy.stats
+    # itself takes about a second to import).
+    return 2.0 * float(special.gammainccinv(3 * window - 1, false_alarm)) / window
 
 
 @dataclass(frozen=True)
