@@ -23,19 +23,19 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from rclpy.node import Node
-from sensor_msgs.msg import Imu, MagneticField
+from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from inalign_core.alignment import Aligner, AlignmentResult, AlignmentState, compass_heading_deg
 from inalign_core.imu import Calibration
 from inalign_core.rotation import quat_to_euler
+from inalign_core.types import FloatArray
 from inalign_nodes import params
 from inalign_nodes.conversions import (
     alignment_row,
     fill,
     initial_pose_row,
     stamp_parts,
-    stamp_seconds,
 )
 from inalign_nodes.node_support import (
     JUMP_BACK_S,
@@ -49,7 +49,6 @@ from inalign_nodes.node_support import (
     run_nodes,
     steady_timer,
     subscribe_sensors,
-    xyz,
 )
 
 POSE_FRAME_ID = "odom"
@@ -106,13 +105,12 @@ class AlignmentNode(Node):
 
     # ---------------------------------------------------------------------------- input
 
-    def _on_mag(self, message: MagneticField) -> None:
-        self.mag.add(stamp_seconds(message.header.stamp), xyz(message.magnetic_field))
+    def _on_mag(self, stamp: float, field_t: FloatArray) -> None:
+        self.mag.add(stamp, field_t)
 
-    def _on_imu(self, message: Imu) -> None:
+    def _on_imu(self, stamp: float, gyro: FloatArray, accel: FloatArray, frame_id: str) -> None:
         self.imu_messages += 1
         self._last_input = time.monotonic()
-        stamp = stamp_seconds(message.header.stamp)
         if stamp < self._newest - JUMP_BACK_S:
             self.get_logger().warning(
                 f"stamp {stamp:.3f} s is {self._newest - stamp:.1f} s before the newest sample "
@@ -125,13 +123,8 @@ class AlignmentNode(Node):
             # Done: the Aligner would keep every further sample as a leftover.
             self.after_result += 1
             return
-        self.frame_id = message.header.frame_id
-        result = self.aligner.add(
-            [stamp],
-            xyz(message.angular_velocity)[None, :],
-            xyz(message.linear_acceleration)[None, :],
-            mag[None, :],
-        )
+        self.frame_id = frame_id
+        result = self.aligner.add([stamp], gyro[None, :], accel[None, :], mag[None, :])
         if result is not None:
             self._on_result(result)
 

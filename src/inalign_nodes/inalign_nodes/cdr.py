@@ -12,6 +12,8 @@ one numpy array. The tests check the bytes against rclpy's and rosbags' serialis
 
 from __future__ import annotations
 
+import functools
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -57,6 +59,7 @@ class Layout:
         return self.values_offset + 8 * self.doubles
 
 
+@functools.lru_cache(maxsize=64)
 def layout(msgtype: str, frame_id: str, child_frame_id: str = "") -> Layout:
     """The layout of `msgtype` messages whose header says `frame_id`."""
     if msgtype not in DOUBLES:
@@ -128,3 +131,45 @@ def decode(
     values = np.ascontiguousarray(data[:, lay.values_offset :]).view("<f8")
     return sec + nsec * 1e-9, values.astype(np.float64), frame_id
 
+
+class MessageDecoder:
+    """Decodes single serialised messages of one fixed-layout type (raw subscriptions).
+
+    The layout is that of :func:`decode`; it is worked out once per frame id. Calling it
+    returns ``(stamp s, values, frame id)``, or None for a message in another layout (the
+    caller then deserialises it with rclpy).
+    """
+
+    def __init__(self, msgtype: str) -> None:
+        if msgtype not in DOUBLES or msgtype in HAS_CHILD_FRAME:
+            raise KeyError(f"no single-message decoder for {msgtype}")
+        self.msgtype = msgtype
+        self._frame_raw = b""
+        self._frame_id = ""
+        self._size = -1
+        self._values = struct.Struct(f"<{DOUBLES[msgtype]}d")
+        self._offset = 0
+
+    def __call__(self, raw: bytes) -> tuple[float, tuple[float, ...], str] | None:
+        if len(raw) < 16 or raw[:4] != _ENCAPSULATION_LE:
+            return None
+        length = int.from_bytes(raw[12:16], "little")
+        frame_raw = raw[16 : 16 + length]
+        if frame_raw != self._frame_raw or self._size < 0:
+            if length < 1 or len(raw) < 16 + length or frame_raw[-1:] != b"\x00":
+                return None
+            frame_id = frame_raw[:-1].decode("utf-8", "replace")
+            lay = layout(self.msgtype, frame_id)
+            self._frame_raw, self._frame_id = frame_raw, frame_id
+            self._size, self._offset = lay.size, lay.values_offset
+        if len(raw) != self._size:
+            return None
+        sec, nsec = _STAMP.unpack_from(raw, 4)
+        return (
+            float(sec) + float(nsec) * 1e-9,
+            self._values.unpack_from(raw, self._offset),
+            (self._frame_id),
+        )
+
+
+_STAMP = struct.Struct("<iI")

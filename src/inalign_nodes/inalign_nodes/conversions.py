@@ -32,6 +32,7 @@ from inalign_core.rotation import (
 )
 from inalign_core.types import FloatArray
 
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 IMU_DOUBLES = 37
 POSE_COV_DOUBLES = 43
 ODOMETRY_DOUBLES = 85
@@ -127,16 +128,22 @@ def odometry_rows(out: NavOutput, q_base_imu: FloatArray) -> FloatArray:
     defines it; the twist and its covariance are rotated into base_link.
     """
     n = len(out)
-    q_imu_base = quat_conjugate(q_base_imu)
-    q_enu_base = quat_multiply(out.q_enu_flu, np.broadcast_to(q_imu_base, (n, 4)))
-    C_base_imu = quat_to_dcm(q_base_imu)
     rows = np.empty((n, ODOMETRY_DOUBLES))
     rows[:, 0:3] = out.pos_enu_m
-    rows[:, 3:7] = quat_to_xyzw(q_enu_base)
     rows[:, 7:43] = out.pose_cov.reshape(n, 36)
+    if np.array_equal(q_base_imu, _IDENTITY):
+        # imu_link is base_link (the default): the rotations below would change nothing.
+        rows[:, 3:7] = quat_to_xyzw(out.q_enu_flu)
+        rows[:, 43:46] = out.vel_body_m_s
+        rows[:, 46:49] = out.omega_body_rad_s
+        rows[:, 49:85] = out.twist_cov.reshape(n, 36)
+        return rows
+    q_imu_base = quat_conjugate(q_base_imu)
+    q_enu_base = quat_multiply(out.q_enu_flu, np.broadcast_to(q_imu_base, (n, 4)))
+    rows[:, 3:7] = quat_to_xyzw(q_enu_base)
     rows[:, 43:46] = quat_rotate(np.broadcast_to(q_base_imu, (n, 4)), out.vel_body_m_s)
     rows[:, 46:49] = quat_rotate(np.broadcast_to(q_base_imu, (n, 4)), out.omega_body_rad_s)
-    rows[:, 49:85] = _rotate_cov(C_base_imu, out.twist_cov).reshape(n, 36)
+    rows[:, 49:85] = _rotate_cov(quat_to_dcm(q_base_imu), out.twist_cov).reshape(n, 36)
     return rows
 
 

@@ -5,10 +5,11 @@ Each node reads its own parameters from the usual `--ros-args` (a parameter file
 
 The driver gets an executor thread of its own: its `imu/capture_gyro_bias` service blocks for
 the device's sampling time, and must not hold up the filters meanwhile. The alignment and
-strapdown nodes share a single-threaded executor, which serves their subscriptions in
-creation order; that keeps the magnetometer pairing exactly that of a replay (see
-:class:`~inalign_nodes.node_support.MagPairing`), which a multi-threaded executor, racing two
-callbacks of one node, would not guarantee.
+strapdown nodes share one single-threaded executor (rclpy's events executor, see
+:func:`~inalign_nodes.node_support.make_executor`), which runs the callbacks one at a time
+in the order the messages arrive; that keeps the magnetometer pairing exactly that of a
+replay (see :class:`~inalign_nodes.node_support.MagPairing`), which a multi-threaded
+executor, racing two callbacks of one node, would not guarantee.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from rclpy.utilities import try_shutdown
 from gx2_driver.device import Gx2ConfigError
 from gx2_driver.node import Gx2Node
 from inalign_nodes.alignment_node import AlignmentNode
-from inalign_nodes.node_support import CONFIG_ERRORS, init_ros, spin
+from inalign_nodes.node_support import CONFIG_ERRORS, init_ros, make_executor, spin
 from inalign_nodes.strapdown_node import StrapdownNode
 
 STARTUP_ERRORS: tuple[type[BaseException], ...] = (Gx2ConfigError, *CONFIG_ERRORS)
@@ -35,7 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = init_ros(argv)
     nodes: list[Node] = []
     driver_executor = SingleThreadedExecutor()
-    filter_executor = SingleThreadedExecutor()
+    filter_executor = make_executor()
     driver_thread: threading.Thread | None = None
     try:
         try:

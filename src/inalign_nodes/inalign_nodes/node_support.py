@@ -10,6 +10,7 @@ subscriptions by deciding on stamps (see :class:`MagPairing`).
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import threading
@@ -33,12 +34,15 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 
 from inalign_core.types import FloatArray
+from inalign_nodes import cdr
+from inalign_nodes.conversions import row_of
 from inalign_nodes.params import ParameterFileError, ParamSpec, check_value, resolve
 
 # Sensor streams: best effort (REP-2003 consumers) and deep enough that the filters, stalled
@@ -182,8 +186,9 @@ class MagPairing:
     replaces a pending older one"). Deciding on stamps, not on which callback ran first,
     makes the pairing independent of how the executor interleaves the two subscriptions,
     provided a magnetometer message is taken before the IMU message published after it:
-    subscribe to the magnetometer first on a single-threaded executor (it serves ready
-    subscriptions in creation order, one message each per pass).
+    a single-threaded executor does that, the events executor by serving messages in their
+    order of arrival, the SingleThreadedExecutor by serving ready subscriptions in creation
+    order (so the magnetometer is subscribed first).
     """
 
     def __init__(self, limit: int = 256) -> None:
@@ -309,6 +314,24 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
     return stop
 
 
+def make_executor() -> Executor:
+    """The executor of the filter nodes: rclpy's events executor where it exists.
+
+    The events executor (C++, in rclpy since Jazzy 7.1.4) serves each message as its event
+    arrives, in arrival order, at well under half the CPU time per message of the Python
+    wait-set loop of the SingleThreadedExecutor (see `make bench`). ``INALIGN_EXECUTOR=single``
+    selects the SingleThreadedExecutor instead.
+    """
+    if os.environ.get("INALIGN_EXECUTOR", "events") != "single":
+        try:
+            from rclpy.experimental.events_executor import EventsExecutor
+        except ImportError:  # an rclpy older than 7.1.4
+            pass
+        else:
+            return EventsExecutor()
+    return SingleThreadedExecutor()
+
+
 def spin(executor: Executor, stop: threading.Event) -> None:
     """Spin until ``stop`` is set or the context shuts down (checked ten times a second)."""
     try:
@@ -335,7 +358,7 @@ def run_nodes(
         except CONFIG_ERRORS as error:
             print(f"{name}: {error}", file=sys.stderr)
             return 1
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         for node in nodes:
             executor.add_node(node)
         spin(executor, stop)
@@ -349,17 +372,48 @@ def run_nodes(
     return 0
 
 
+# (stamp s, gyro (3,) rad/s, accel (3,) m/s², frame id) of an imu/data_raw message.
+ImuCallback = Callable[[float, FloatArray, FloatArray, str], None]
+# (stamp s, field (3,) T) of an imu/mag message.
+MagCallback = Callable[[float, FloatArray], None]
+
+
 def subscribe_sensors(
-    node: Node,
-    on_imu: Callable[[Any], None],
-    on_mag: Callable[[Any], None],
-    events: QosEvents,
+    node: Node, on_imu: ImuCallback, on_mag: MagCallback, events: QosEvents
 ) -> None:
-    """imu/mag, then imu/data_raw, with sensor-data QoS (the order matters: see MagPairing)."""
+    """imu/mag, then imu/data_raw, with sensor-data QoS (the order matters: see MagPairing).
+
+    The messages are taken serialised and decoded by :class:`inalign_nodes.cdr.MessageDecoder`
+    (the layout the replay reads from bags), which costs a fraction of building rclpy message
+    objects; a message in another layout is deserialised by rclpy.
+    """
+    imu_decoder = cdr.MessageDecoder("sensor_msgs/msg/Imu")
+    mag_decoder = cdr.MessageDecoder("sensor_msgs/msg/MagneticField")
+
+    def imu_raw(raw: bytes) -> None:
+        decoded = imu_decoder(raw)
+        if decoded is None:
+            decoded = _deserialised(raw, Imu)
+        stamp, v, frame_id = decoded
+        on_imu(stamp, np.array(v[13:16]), np.array(v[25:28]), frame_id)
+
+    def mag_raw(raw: bytes) -> None:
+        decoded = mag_decoder(raw)
+        if decoded is None:
+            decoded = _deserialised(raw, MagneticField)
+        on_mag(decoded[0], np.array(decoded[1][0:3]))
+
     subscription = events.subscription
     node.create_subscription(
-        MagneticField, "imu/mag", on_mag, SENSOR_QOS, event_callbacks=subscription()
+        MagneticField, "imu/mag", mag_raw, SENSOR_QOS, event_callbacks=subscription(), raw=True
     )
     node.create_subscription(
-        Imu, "imu/data_raw", on_imu, SENSOR_QOS, event_callbacks=subscription()
+        Imu, "imu/data_raw", imu_raw, SENSOR_QOS, event_callbacks=subscription(), raw=True
     )
+
+
+def _deserialised(raw: bytes, msg_type: Any) -> tuple[float, tuple[float, ...], str]:
+    """(stamp, float fields, frame id) of a message rclpy deserialises."""
+    message = deserialize_message(raw, msg_type)
+    stamp = float(message.header.stamp.sec) + float(message.header.stamp.nanosec) * 1e-9
+    return stamp, tuple(row_of(message).tolist()), message.header.frame_id

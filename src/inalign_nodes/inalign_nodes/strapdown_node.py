@@ -22,7 +22,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from sensor_msgs.msg import Imu, MagneticField
+from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from inalign_core.alignment import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S
@@ -30,15 +30,13 @@ from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.navigation import NavOutput
 from inalign_core.pipeline import NavigationSession, NavSessionConfig
 from inalign_core.types import FloatArray
-from inalign_nodes import params
+from inalign_nodes import cdr, params
 from inalign_nodes.conversions import (
-    fill,
     imu_data_rows,
     mounting_quaternion,
     odometry_rows,
     result_from_row,
     row_of,
-    stamp_parts,
     stamp_seconds,
 )
 from inalign_nodes.node_support import (
@@ -54,9 +52,10 @@ from inalign_nodes.node_support import (
     run_nodes,
     steady_timer,
     subscribe_sensors,
-    xyz,
 )
 
+IMU_TYPE = "sensor_msgs/msg/Imu"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 WAITING = "waiting_for_alignment"
 NAVIGATING = "navigating"
 # The IMU rate is the median step of the first usable stamps, as the Aligner estimates it.
@@ -156,13 +155,12 @@ class StrapdownNode(Node):
 
     # ---------------------------------------------------------------------------- input
 
-    def _on_mag(self, message: MagneticField) -> None:
-        self.mag.add(stamp_seconds(message.header.stamp), xyz(message.magnetic_field))
+    def _on_mag(self, stamp: float, field_t: FloatArray) -> None:
+        self.mag.add(stamp, field_t)
 
-    def _on_imu(self, message: Imu) -> None:
+    def _on_imu(self, stamp: float, gyro: FloatArray, accel: FloatArray, frame_id: str) -> None:
         self.imu_messages += 1
         self._last_input = time.monotonic()
-        stamp = stamp_seconds(message.header.stamp)
         if stamp < self._newest - JUMP_BACK_S:
             self.get_logger().warning(
                 f"stamp {stamp:.3f} s is {self._newest - stamp:.1f} s before the newest sample "
@@ -170,9 +168,7 @@ class StrapdownNode(Node):
             )
             self._reset()
         mag = self.mag.take(stamp)
-        gyro = xyz(message.angular_velocity)
-        accel = xyz(message.linear_acceleration)
-        self.frame_id = message.header.frame_id
+        self.frame_id = frame_id
         self._newest = max(self._newest, stamp)
         self.rate.add(stamp, gyro, accel)
         self.buffer.append((stamp, gyro, accel, mag))
@@ -263,17 +259,15 @@ class StrapdownNode(Node):
         rate = self.rate.rate_hz or 1.0
         accel_var = float(np.max(self.noise.accel_vrw_m_s_sqrt_s) ** 2) * max(rate, 1.0)
         imu = imu_data_rows(out, accel, accel_var)
-        for k, stamp in enumerate(out.stamp_s.tolist()):
-            sec, nanosec = stamp_parts(stamp)
-            o = fill(Odometry(), odom[k])
-            o.header.stamp.sec, o.header.stamp.nanosec = sec, nanosec
-            o.header.frame_id = self.odom_frame
-            o.child_frame_id = self.base_frame
-            self.pub_odom.publish(o)
-            d = fill(Imu(), imu[k])
-            d.header.stamp.sec, d.header.stamp.nanosec = sec, nanosec
-            d.header.frame_id = self.frame_id
-            self.pub_imu.publish(d)
+        # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
+        # at a fraction of the cost of filling rclpy message objects.
+        odom_cdr = cdr.encode(
+            cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
+        )
+        imu_cdr = cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu)
+        for k in range(len(out)):
+            self.pub_odom.publish(odom_cdr[k].tobytes())
+            self.pub_imu.publish(imu_cdr[k].tobytes())
         self.published += len(out)
         self.last_pose_cov = out.pose_cov[-1]
 

@@ -89,3 +89,42 @@ def test_mixed_layouts_are_left_to_the_slow_path() -> None:
     assert cdr.decode("sensor_msgs/msg/Imu", [a[0].tobytes(), b[0].tobytes()]) is None
     big_endian = b"\x00\x00" + a[0].tobytes()[2:]
     assert cdr.decode("sensor_msgs/msg/Imu", [big_endian]) is None
+
+
+@pytest.mark.parametrize("frame_id", ["imu_link", "imu", "", "a_longer_frame_name"])
+@pytest.mark.parametrize(
+    ("msgtype", "cls"),
+    [("sensor_msgs/msg/Imu", Imu), ("sensor_msgs/msg/MagneticField", MagneticField)],
+)
+def test_single_message_decoder_reads_what_rclpy_serialises(
+    msgtype: str, cls: type, frame_id: str
+) -> None:
+    decoder = cdr.MessageDecoder(msgtype)
+    rng = np.random.default_rng(11)
+    for stamp_ns in (0, 1_000_123_456_789, 1_765_000_000_500_000_000):
+        message = cls()
+        message.header.frame_id = frame_id
+        message.header.stamp.sec, message.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        values = rng.normal(size=cdr.DOUBLES[msgtype])
+        _fill(message, values)
+        decoded = decoder(serialize_message(message))
+        assert decoded is not None
+        stamp, got, frame = decoded
+        sec, nsec = divmod(stamp_ns, 1_000_000_000)
+        # The same stamp as the block decoder's (and the nodes' stamp_seconds).
+        assert stamp == float(sec) + float(nsec) * 1e-9
+        np.testing.assert_array_equal(got, values)
+        assert frame == frame_id
+
+
+def test_single_message_decoder_refuses_other_layouts() -> None:
+    decoder = cdr.MessageDecoder("sensor_msgs/msg/Imu")
+    good = cdr.encode(cdr.layout("sensor_msgs/msg/Imu", "imu_link"), [1.0], np.ones((1, 37)))
+    raw = good[0].tobytes()
+    assert decoder(raw) is not None
+    assert decoder(b"\x00\x00" + raw[2:]) is None  # big-endian encapsulation
+    assert decoder(raw[:-8]) is None  # truncated
+    assert decoder(raw + b"\x00" * 8) is None  # longer than the layout
+    assert decoder(raw[:10]) is None
+    with pytest.raises(KeyError):
+        cdr.MessageDecoder("nav_msgs/msg/Odometry")

@@ -118,3 +118,21 @@ def test_a_field_goes_to_the_first_imu_sample_stamped_after_it_and_a_newer_one_w
     pairing.add(13.0, c)
     np.testing.assert_array_equal(pairing.take(13.5), c)
     assert (pairing.received, pairing.attached) == (3, 2)
+
+
+def test_the_rclpy_fallback_decodes_as_the_fast_decoder() -> None:
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Imu
+
+    from inalign_nodes import cdr
+    from inalign_nodes.node_support import _deserialised
+
+    message = Imu()
+    message.header.frame_id = "imu_link"
+    message.header.stamp.sec, message.header.stamp.nanosec = 1_765_000_000, 123_456_789
+    message.angular_velocity.x, message.linear_acceleration.z = 0.01, 9.81
+    message.orientation_covariance[4] = -1.0
+    raw = serialize_message(message)
+    fast = cdr.MessageDecoder("sensor_msgs/msg/Imu")(raw)
+    assert fast is not None
+    assert _deserialised(raw, Imu) == fast

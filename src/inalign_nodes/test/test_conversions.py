@@ -1,0 +1,65 @@
+"""odometry/ins rows: the pose of base_link and the twist in base_link for a mounting rotation."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from inalign_core.navigation import NavOutput
+from inalign_core.rotation import quat_from_xyzw, quat_multiply, quat_normalize, quat_to_dcm
+from inalign_nodes.conversions import mounting_quaternion, odometry_rows
+
+
+def _output(n: int = 4) -> NavOutput:
+    rng = np.random.default_rng(5)
+    a = rng.normal(size=(n, 6, 6))
+    b = rng.normal(size=(n, 6, 6))
+    return NavOutput(
+        stamp_s=np.arange(n) * 0.01,
+        q_enu_flu=quat_normalize(rng.normal(size=(n, 4))),
+        pos_enu_m=rng.normal(size=(n, 3)),
+        vel_enu_m_s=rng.normal(size=(n, 3)),
+        vel_body_m_s=rng.normal(size=(n, 3)),
+        omega_body_rad_s=rng.normal(size=(n, 3)),
+        pose_cov=a @ np.swapaxes(a, 1, 2),
+        twist_cov=b @ np.swapaxes(b, 1, 2),
+    )
+
+
+def test_a_yawed_mounting_rotates_the_pose_and_the_twist_into_base_link() -> None:
+    out = _output()
+    q_base_imu = mounting_quaternion([0.0, 0.0, 90.0])  # imu_link x = base_link y
+    rows = odometry_rows(out, q_base_imu)
+    C = quat_to_dcm(q_base_imu)
+    q_enu_base = quat_from_xyzw(rows[:, 3:7])
+    # base_link in ENU: the IMU attitude times imu <- base.
+    for k in range(len(out)):
+        C_enu_base = quat_to_dcm(out.q_enu_flu[k]) @ C.T
+        np.testing.assert_allclose(quat_to_dcm(q_enu_base[k]), C_enu_base, atol=1e-12)
+    np.testing.assert_allclose(rows[:, 43:46], out.vel_body_m_s @ C.T, atol=1e-12)
+    v = out.vel_body_m_s  # forward in imu_link is left in base_link
+    np.testing.assert_allclose(
+        rows[:, 43:46], np.column_stack([-v[:, 1], v[:, 0], v[:, 2]]), atol=1e-12
+    )
+    np.testing.assert_allclose(rows[:, 46:49], out.omega_body_rad_s @ C.T, atol=1e-12)
+    R = np.zeros((6, 6))
+    R[:3, :3] = R[3:, 3:] = C
+    np.testing.assert_allclose(
+        rows[:, 49:85].reshape(-1, 6, 6), R @ out.twist_cov @ R.T, atol=1e-12
+    )
+    # Position and pose covariance are of the same point in ENU.
+    np.testing.assert_array_equal(rows[:, 0:3], out.pos_enu_m)
+    np.testing.assert_array_equal(rows[:, 7:43].reshape(-1, 6, 6), out.pose_cov)
+
+
+def test_the_identity_mounting_shortcut_equals_the_rotation_it_skips() -> None:
+    out = _output()
+    fast = odometry_rows(out, np.array([1.0, 0.0, 0.0, 0.0]))
+    # The same rotation as the quaternion -1 goes through the general path.
+    general = odometry_rows(out, np.array([-1.0, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(fast[:, 3:7], -general[:, 3:7], atol=1e-15, rtol=0)
+    np.testing.assert_allclose(
+        fast[:, [0, 1, 2, *range(7, 85)]], general[:, [0, 1, 2, *range(7, 85)]], atol=1e-15, rtol=0
+    )
+    np.testing.assert_array_equal(
+        quat_multiply(out.q_enu_flu, [1.0, 0.0, 0.0, 0.0]), quat_from_xyzw(fast[:, 3:7])
+    )
