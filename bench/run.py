@@ -168,15 +168,14 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
     """The three nodes as processes against the emulator: latency to odometry/ins and CPU.
 
     Latency: from the return of the emulator's write of a record (CLOCK_MONOTONIC, shared by
-    all processes) to the arrival of the odometry message whose stamp is that record's.
+    all processes) to the arrival of the odometry message whose stamp is that record's, in a
+    probe process (bench/probe.py). A record gets its stamp from the imu/data_raw message
+    that reaches the probe after it and before the next record is written (the driver takes
+    well under a period: see the driver bench); stamps are not compared with wall-clock
+    write times, since the driver's stamps follow the device clock through its offset filter
+    and can sit a period or more from them.
     """
     import random
-
-    import rclpy
-    from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
 
     from gx2_driver.emulator import Gx2Emulator, static_source
 
@@ -187,14 +186,13 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(random.randint(120, 200))
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-    writes: list[tuple[float, float]] = []  # (wall clock, monotonic) of each record's write
+    writes: list[float] = []  # monotonic time of each record's write
     link = work / "gx2"
     emulator = Gx2Emulator(
         link,
         source=static_source(rate_hz),
         rate_hz=rate_hz,
-        on_write=lambda _r, _t, mono: writes.append((time.time(), mono)),
+        on_write=lambda _r, _t, mono: writes.append(mono),
     )
     fast = ["-p", "min_static_s:=3.0", "-p", "max_static_s:=4.0", "-p", "coarse_s:=1.0"]
     commands = {
@@ -202,19 +200,15 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
         "alignment_node": (["inalign_nodes", "alignment_node"], fast),
         "strapdown_node": (["inalign_nodes", "strapdown_node"], []),
     }
-    received: list[tuple[float, float]] = []  # (stamp, monotonic arrival)
-    context = Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("bench_probe", context=context)
-
-    def on_odometry(message: Odometry) -> None:
-        stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
-        received.append((stamp, time.monotonic()))
-
-    node.create_subscription(Odometry, "odometry/ins", on_odometry, qos_profile_sensor_data)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    probe_out = work / "probe.json"
+    ready = work / "probe.json.ready"
+    probe = subprocess.Popen(
+        [sys.executable, str(HERE / "probe.py"), str(probe_out)],
+        env=env,
+        stderr=(work / "probe.stderr").open("wb"),
+    )
     processes: dict[str, subprocess.Popen[bytes]] = {}
+    time.sleep(1.0)  # the probe subscribed before the first record
     emulator.start()
     try:
         for name, ((package, exe), extra) in commands.items():
@@ -225,48 +219,49 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
                 stderr=(work / f"{name}.stderr").open("wb"),
             )
         deadline = time.monotonic() + 60.0
-        while not received and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-        if not received:
+        while not ready.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not ready.exists():
             raise RuntimeError("no odometry/ins within 60 s")
         # The strapdown node first works through the samples it buffered during alignment:
         # let it catch up before measuring the steady state.
-        settle = time.monotonic() + 3.0
-        while time.monotonic() < settle:
-            executor.spin_once(timeout_sec=0.05)
+        time.sleep(3.0)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in processes.items()}
-        start, first = time.monotonic(), len(received)
+        start = time.monotonic()
         writes_before = len(writes)
-        while time.monotonic() - start < seconds:
-            executor.spin_once(timeout_sec=0.05)
+        time.sleep(seconds)
         elapsed = time.monotonic() - start
         cpu = {name: (_cpu_seconds(p.pid) - cpu0[name]) / elapsed for name, p in processes.items()}
         written = len(writes) - writes_before
+        end = start + elapsed
+        time.sleep(0.2)  # the last odometry of the window on its way
     finally:
-        for p in processes.values():
+        for p in (*processes.values(), probe):
             p.send_signal(2)
-        for p in processes.values():
+        for p in (*processes.values(), probe):
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 p.kill()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
         emulator.stop()
-    wall = np.array([w[0] for w in writes])
-    mono = np.array([w[1] for w in writes])
-    latencies = []
-    for stamp, arrival in received[first:]:
-        k = int(np.argmin(np.abs(wall - stamp)))
-        if abs(wall[k] - stamp) < 0.4 / rate_hz:
-            latencies.append(arrival - mono[k])
-    lat = np.array(latencies) * 1e3
+    seen = json.loads(probe_out.read_text())
+    mono = np.array(writes)
+    # The write each imu/data_raw message followed: the last one before its arrival, if the
+    # message came before the next write.
+    written_at: dict[float, float] = {}
+    for stamp, arrival in seen["raw"]:
+        k = int(np.searchsorted(mono, arrival)) - 1
+        if k >= 0 and (k + 1 == mono.size or arrival < mono[k + 1]):
+            written_at[stamp] = float(mono[k])
+    window = [
+        (s, a) for s, a in seen["odometry"] if s in written_at and start <= written_at[s] < end
+    ]
+    lat = np.array([a - written_at[s] for s, a in window]) * 1e3
     return {
         "rate_hz": rate_hz,
         "seconds": elapsed,
         "records_written": written,
-        "odometry_received": len(received) - first,
+        "odometry_received": sum(start <= a < end for _, a in seen["odometry"]),
         "matched": int(lat.size),
         "latency_median_ms": float(np.median(lat)) if lat.size else float("nan"),
         "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core.types import FloatArray
+from inalign_core.types import FloatArray, stack_last
 
 A = 6378137.0
 """Semi-major axis, m."""
@@ -101,7 +101,7 @@ def earth_rate_enu(lat_rad: npt.ArrayLike) -> FloatArray:
     ndarray, shape (..., 3), rad/s
     """
     lat = _f64(lat_rad)
-    return np.stack([np.zeros_like(lat), OMEGA_E * np.cos(lat), OMEGA_E * np.sin(lat)], axis=-1)
+    return stack_last(0.0, OMEGA_E * np.cos(lat), OMEGA_E * np.sin(lat))
 
 
 def radii(lat_rad: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -145,10 +145,7 @@ def transport_rate_enu(
     v = _as_vectors(v_enu, "v_enu")
     rm, rn = radii(lat)
     ve, vn = v[..., 0], v[..., 1]
-    return np.stack(
-        [-vn / (rm + h), ve / (rn + h), ve * np.tan(lat) / (rn + h)],
-        axis=-1,
-    )
+    return stack_last(-vn / (rm + h), ve / (rn + h), ve * np.tan(lat) / (rn + h))
 
 
 def lla_to_ecef(lat_rad: npt.ArrayLike, lon_rad: npt.ArrayLike, h_m: npt.ArrayLike) -> FloatArray:
@@ -168,13 +165,10 @@ def lla_to_ecef(lat_rad: npt.ArrayLike, lon_rad: npt.ArrayLike, h_m: npt.ArrayLi
     h = _f64(h_m)
     _, rn = radii(lat)
     cl = np.cos(lat)
-    return np.stack(
-        [
-            (rn + h) * cl * np.cos(lon),
-            (rn + h) * cl * np.sin(lon),
-            (rn * (1.0 - E2) + h) * np.sin(lat),
-        ],
-        axis=-1,
+    return stack_last(
+        (rn + h) * cl * np.cos(lon),
+        (rn + h) * cl * np.sin(lon),
+        (rn * (1.0 - E2) + h) * np.sin(lat),
     )
 
 

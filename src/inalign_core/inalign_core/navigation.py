@@ -50,6 +50,11 @@ from inalign_core.strapdown import Strapdown
 from inalign_core.types import FloatArray
 
 
+# Position and phi among the error states (the pose covariance), and a 3 x 3 identity.
+_POSE_INDEX = np.r_[0:3, 6:9]
+_EYE3 = np.eye(3)
+
+
 class _Epoch(NamedTuple):
     """What the outputs need from a filter epoch (they hold until the next one)."""
 
@@ -874,8 +879,7 @@ class Navigator:
                 grown += np.take(series[i], inverse, axis=0)
                 grown *= x
             P_out[later] += grown.reshape(-1, 12, 12)
-        pose_index = np.r_[0:3, 6:9]
-        pose = P_out[:, pose_index[:, None], pose_index[None, :]]
+        pose = P_out[:, _POSE_INDEX[:, None], _POSE_INDEX[None, :]]
         # v_b = C_bn v has the error C_bn (dv - [v x] phi); omega_b the residual gyro bias:
         # the twist depends on the velocity, attitude and gyro-bias errors (states 3..11).
         k = q.shape[0]
@@ -886,7 +890,7 @@ class Navigator:
         J[:, 3, 6] = J[:, 4, 7] = J[:, 5, 8] = 1.0
         twist = J @ P_out[:, 3:12, 3:12] @ np.swapaxes(J, 1, 2)
         white = self._gyro_white_var[None, :] / dt[sel, None]
-        twist[:, 3:6, 3:6] += white[:, :, None] * np.eye(3)[None, :, :]
+        twist[:, 3:6, 3:6] += white[:, :, None] * _EYE3
         twist = 0.5 * (twist + np.swapaxes(twist, 1, 2))
         return pose, twist
 

@@ -20,7 +20,7 @@ from inalign_core import earth
 from inalign_core.alignment import MODES, AlignmentResult, gravity_sigma
 from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.navigation import NavConfig, Navigator, NavOutput
-from inalign_core.static_detector import GlrtConfig, StreamingStaticDetector
+from inalign_core.static_detector import GlrtConfig, WindowDecision
 from inalign_core.types import FloatArray
 
 
@@ -37,9 +37,9 @@ class NavSessionConfig:
     only the (rate-limited) magnetometer heading needs the filter: one step of 0.1 s gives
     the same covariance as ten of 0.01 s to a fraction of a per cent (see
     :class:`~inalign_core.navigation.NavConfig`) at a tenth of the cost. None: as at rest.
-    Once aligned, zero-velocity updates at 20 Hz instead of 100 Hz change little (on a
-    simulated stop-and-go run: the same position error to 3 cm in 9 m, the position sigma
-    2 % larger) and make navigation through long rests about four times cheaper.
+    Keep ``filter_rate_hz`` at the IMU rate: on the simulated ``turns`` run (300 s, gx2,
+    three seeds) zero-rate and zero-velocity updates at 20 Hz instead of 100 Hz end with
+    10 m to 10 km of horizontal error instead of 0.04 to 0.2 m.
     """
 
     mode: str = "full"
@@ -106,7 +106,7 @@ class NavigationSession:
         initial = result.nav_initial_state()
         self.navigator = Navigator(initial, noise, self.config.nav_config())
         self.start_s = initial.stamp_s
-        self._detector: StreamingStaticDetector | None = None
+        self._detector: WindowDecision | None = None
         if self.config.mode == "full":
             rate = rate_hz if rate_hz is not None else result.rate_hz
             assert result.gyro_bias_rad_s is not None and result.gyro_bias_cov is not None
@@ -122,7 +122,7 @@ class NavigationSession:
                 gyro_bias_rad_s=result.gyro_bias_rad_s,
                 gyro_bias_sigma_rad_s=np.sqrt(np.diag(result.gyro_bias_cov)),
             )
-            self._detector = StreamingStaticDetector(glrt)
+            self._detector = WindowDecision(glrt)
         self._last_stamp = self.start_s
         self.static_samples = 0
 
@@ -162,7 +162,7 @@ class NavigationSession:
             self._last_stamp = last
             static = np.zeros(n, dtype=bool)
             if np.any(increasing):
-                update = self._detector.update(t[increasing], w[increasing], f[increasing])
-                static[increasing] = update.window_static
+                _, window_static = self._detector.update(w[increasing], f[increasing])
+                static[increasing] = window_static
             self.static_samples += int(np.count_nonzero(static))
         return self.navigator.process(t, w, f, m, static)

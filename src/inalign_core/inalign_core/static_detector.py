@@ -459,6 +459,41 @@ class StaticUpdate:
     rest_periods: tuple[RestPeriod, ...]
 
 
+class WindowDecision:
+    """The statistic and decision of the newest windows, fed in chunks (no rest periods).
+
+    What :class:`StreamingStaticDetector` computes first, for callers that need only the
+    undelayed decision (the navigation's aiding switch): the same numbers for any chunking.
+    The samples must be finite and in order (unchecked).
+    """
+
+    def __init__(self, config: GlrtConfig) -> None:
+        self.config = config
+        self._w = config.window
+        self._gyro_tail = np.empty((0, 3))
+        self._accel_tail = np.empty((0, 3))
+
+    def update(
+        self, gyro_rad_s: FloatArray, accel_m_s2: FloatArray
+    ) -> tuple[FloatArray, BoolArray]:
+        """T (K,) of the windows ending at the K new samples (NaN before the first full
+        window) and ``T < γ`` for them."""
+        k = gyro_rad_s.shape[0]
+        statistic = np.full(k, np.nan)
+        if k:
+            w = self._w
+            gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
+            accel = np.concatenate((self._accel_tail, accel_m_s2))
+            stat = glrt_statistic(gyro, accel, self.config)
+            if stat.size:
+                statistic[k - stat.size :] = stat
+            self._gyro_tail = gyro[-(w - 1) :].copy()
+            self._accel_tail = accel[-(w - 1) :].copy()
+        with np.errstate(invalid="ignore"):
+            window_static = statistic < self.config.threshold
+        return statistic, window_static
+
+
 class StreamingStaticDetector:
     """The detector fed sample by sample or chunk by chunk (same results as the batch).
 
@@ -471,8 +506,7 @@ class StreamingStaticDetector:
     def __init__(self, config: GlrtConfig) -> None:
         self.config = config
         w = config.window
-        self._gyro_tail = np.empty((0, 3))
-        self._accel_tail = np.empty((0, 3))
+        self._windows = WindowDecision(config)
         # Window decisions of the windows ending at the last W - 1 samples (False before the
         # first full window), for the coverage of samples not yet resolved.
         self._wflag_tail = np.zeros(0, dtype=bool)
@@ -532,19 +566,9 @@ class StreamingStaticDetector:
                 f"stamps go backwards between calls: {self._last_stamp} -> {t[0]}"
             )
         w = self._w
-        statistic = np.full(k, np.nan)
+        statistic, window_static = self._windows.update(g, a)
         if k:
             self._last_stamp = float(t[-1])
-            gyro = np.concatenate((self._gyro_tail, g))
-            accel = np.concatenate((self._accel_tail, a))
-            stat = glrt_statistic(gyro, accel, self.config)
-            if stat.size:
-                statistic[k - stat.size :] = stat
-            self._gyro_tail = gyro[-(w - 1) :].copy()
-            self._accel_tail = accel[-(w - 1) :].copy()
-        with np.errstate(invalid="ignore"):
-            window_static = statistic < self.config.threshold
-        if k:
             self._window_static = bool(window_static[-1])
         self._pending_stamps = np.concatenate((self._pending_stamps, t))
         self._n += k

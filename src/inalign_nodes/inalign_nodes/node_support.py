@@ -40,6 +40,7 @@ from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 
+from inalign_core import strapdown
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
 from inalign_nodes.conversions import row_of
@@ -296,6 +297,10 @@ CONFIG_ERRORS: tuple[type[BaseException], ...] = (
 def init_ros(argv: Sequence[str] | None) -> threading.Event:
     """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event.
 
+    The strapdown loop stays plain Python in a node: it integrates one sample per call,
+    where numba's kernel gains nothing, and loading it mid-run would stall the callbacks
+    for a second.
+
     rclpy's own handlers shut the context down from under a running executor, whose take
     of a message then fails with a traceback; here the spin loop sees the event, returns,
     and the caller destroys the nodes and shuts down in order.
@@ -304,6 +309,7 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
         args=list(argv) if argv is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
     )
+    strapdown.use_compiled("python")
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: object) -> None:
