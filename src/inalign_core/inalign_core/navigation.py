@@ -49,7 +49,6 @@ from inalign_core.rotation import quat_conjugate, quat_rotate, quat_to_dcm, skew
 from inalign_core.strapdown import Strapdown
 from inalign_core.types import FloatArray
 
-
 # Position and phi among the error states (the pose covariance), and a 3 x 3 identity.
 _POSE_INDEX = np.r_[0:3, 6:9]
 _EYE3 = np.eye(3)
