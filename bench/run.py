@@ -45,13 +45,15 @@ def _machine() -> dict[str, str]:
     }
 
 
-# Runs `inalign` and reports the process's own peak memory (ru_maxrss of the children is the
-# largest of all of them so far, not this one's).
+# Runs `inalign` and reports the process's own peak memory: VmHWM of /proc/self/status
+# (ru_maxrss is no good: Linux carries it over the exec from the forking bench process, which
+# is bigger than a replay by the time it runs).
 _CLI_WITH_PEAK = (
-    "import resource, sys\n"
+    "import sys\n"
     "from inalign_nodes import cli\n"
     "code = cli.main(sys.argv[1:])\n"
-    "print(f'peak_kib={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}', file=sys.stderr)\n"
+    "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0].split()[1]\n"
+    "print(f'peak_kib={hwm}', file=sys.stderr)\n"
     "sys.exit(code)\n"
 )
 
@@ -413,9 +415,10 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             f"| replay, plain Python | {replay['replay_python_s']:.1f} s "
             f"({replay['replay_python_samples_per_s']:,.0f} samples/s), ratio "
             f"{replay['ratio_python_to_floor']:.2f} | the same with `INALIGN_NO_NUMBA=1` |",
-            f"| peak memory, 10 min bag | {replay['peak_rss_mib_10min']:.0f} MiB | ru_maxrss |",
+            f"| peak memory, 10 min bag | {replay['peak_rss_mib_10min']:.0f} MiB "
+            "| VmHWM of the replay process |",
             f"| peak memory, long bag | {replay['peak_rss_mib_long']:.0f} MiB "
-            f"({replay['peak_rss_mib_long_python']:.0f} MiB without numba) | ru_maxrss |",
+            f"({replay['peak_rss_mib_long_python']:.0f} MiB without numba) | VmHWM |",
             "",
         ]
     core = results.get("core")
@@ -488,8 +491,9 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             )
         lines.append(
             "\nLatency: from the emulator's write of a record (monotonic clock, shared by the "
-            "processes) to the arrival of its odometry/ins message in a probe process; CPU: "
-            "utime + stime from /proc over the measured seconds, after alignment."
+            "processes) to the arrival of its odometry/ins message in a probe process "
+            "(bench/probe.py), the record known by the imu/data_raw message that followed its "
+            "write; CPU: utime + stime from /proc over the measured seconds, after alignment."
         )
     return "\n".join(lines) + "\n"
 

@@ -23,6 +23,7 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock
 from rclpy.clock_type import ClockType
+from rclpy.context import Context
 from rclpy.event_handler import (
     PublisherEventCallbacks,
     QoSMessageLostInfo,
@@ -320,13 +321,14 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
     return stop
 
 
-def make_executor() -> Executor:
+def make_executor(context: Context | None = None) -> Executor:
     """The executor of the filter nodes: rclpy's events executor where it exists.
 
     The events executor (C++, in rclpy since Jazzy 7.1.4) serves each message as its event
-    arrives, in arrival order, at well under half the CPU time per message of the Python
-    wait-set loop of the SingleThreadedExecutor (see `make bench`). ``INALIGN_EXECUTOR=single``
-    selects the SingleThreadedExecutor instead.
+    arrives, in arrival order, for a quarter of the CPU time of the Python wait-set loop of
+    the SingleThreadedExecutor: the alignment node, which only takes its two 100 Hz topics
+    once aligned, uses 3.6 % of a core with it and 14.7 % without (bench_live).
+    ``INALIGN_EXECUTOR=single`` selects the SingleThreadedExecutor instead.
     """
     if os.environ.get("INALIGN_EXECUTOR", "events") != "single":
         try:
@@ -334,8 +336,8 @@ def make_executor() -> Executor:
         except ImportError:  # an rclpy older than 7.1.4
             pass
         else:
-            return EventsExecutor()
-    return SingleThreadedExecutor()
+            return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
 
 
 def spin(executor: Executor, stop: threading.Event) -> None:

@@ -253,21 +253,23 @@ class StrapdownNode(Node):
     def _publish(self, out: NavOutput, t: FloatArray, f: FloatArray) -> None:
         session = self.session
         assert session is not None
-        odom = odometry_rows(out, self.q_base_imu)
+        # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
+        # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
+        # what the latency is measured on.
+        odom_cdr = cdr.encode(
+            cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame),
+            out.stamp_s,
+            odometry_rows(out, self.q_base_imu),
+        )
+        for row in odom_cdr:
+            self.pub_odom.publish(row.tobytes())
         index = np.searchsorted(t, out.stamp_s)
         accel = session.calibration.apply_accel(f[index]) - session.navigator.accel_bias_m_s2
         rate = self.rate.rate_hz or 1.0
         accel_var = float(np.max(self.noise.accel_vrw_m_s_sqrt_s) ** 2) * max(rate, 1.0)
         imu = imu_data_rows(out, accel, accel_var)
-        # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
-        # at a fraction of the cost of filling rclpy message objects.
-        odom_cdr = cdr.encode(
-            cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
-        )
-        imu_cdr = cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu)
-        for k in range(len(out)):
-            self.pub_odom.publish(odom_cdr[k].tobytes())
-            self.pub_imu.publish(imu_cdr[k].tobytes())
+        for row in cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu):
+            self.pub_imu.publish(row.tobytes())
         self.published += len(out)
         self.last_pose_cov = out.pose_cov[-1]
 

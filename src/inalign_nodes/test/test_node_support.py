@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -136,3 +137,28 @@ def test_the_rclpy_fallback_decodes_as_the_fast_decoder() -> None:
     fast = cdr.MessageDecoder("sensor_msgs/msg/Imu")(raw)
     assert fast is not None
     assert _deserialised(raw, Imu) == fast
+
+
+def test_the_filter_nodes_spin_the_events_executor_unless_told_otherwise(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.utilities import try_shutdown
+
+    from inalign_nodes.node_support import make_executor
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        monkeypatch.delenv("INALIGN_EXECUTOR", raising=False)
+        events = make_executor(context)
+        assert type(events).__name__ == "EventsExecutor"
+        events.shutdown()
+        monkeypatch.setenv("INALIGN_EXECUTOR", "single")
+        single = make_executor(context)
+        assert isinstance(single, SingleThreadedExecutor)
+        single.shutdown()
+    finally:
+        try_shutdown(context=context)
