@@ -95,7 +95,7 @@ class AlignmentNode(Node):
             event_callbacks=self.events.publisher(),
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        subscribe_sensors(self, self._on_imu, self._on_mag, self.events)
+        subscribe_sensors(self, self._on_imu, self.mag, self.events)
         self.create_service(Trigger, "alignment/restart", self._on_restart)
         steady_timer(self, self.publish_diagnostics)
         cfg = self.aligner.config
@@ -104,9 +104,6 @@ class AlignmentNode(Node):
         )
 
     # ---------------------------------------------------------------------------- input
-
-    def _on_mag(self, stamp: float, field_t: FloatArray) -> None:
-        self.mag.add(stamp, field_t)
 
     def _on_imu(self, stamp: float, gyro: FloatArray, accel: FloatArray, frame_id: str) -> None:
         self.imu_messages += 1

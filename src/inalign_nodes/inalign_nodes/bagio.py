@@ -54,8 +54,8 @@ from rosbags.typesys.store import Typestore
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
 
-IMU_TYPE = "sensor_msgs/msg/Imu"
-MAG_TYPE = "sensor_msgs/msg/MagneticField"
+IMU_TYPE = cdr.IMU_TYPE
+MAG_TYPE = cdr.MAG_TYPE
 POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 TRUTH_KEY = "inalign.truth"
 

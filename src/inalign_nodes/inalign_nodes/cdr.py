@@ -24,15 +24,19 @@ from inalign_core.types import FloatArray
 
 _ENCAPSULATION_LE = b"\x00\x01\x00\x00"
 
+IMU_TYPE = "sensor_msgs/msg/Imu"
+MAG_TYPE = "sensor_msgs/msg/MagneticField"
+ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
+
 # Number of float64 values after the header (and child frame id) of each message type.
 DOUBLES = {
-    "sensor_msgs/msg/Imu": 37,  # orientation 4, cov 9, rate 3, cov 9, accel 3, cov 9
-    "sensor_msgs/msg/MagneticField": 12,  # field 3, cov 9
+    IMU_TYPE: 37,  # orientation 4, cov 9, rate 3, cov 9, accel 3, cov 9
+    MAG_TYPE: 12,  # field 3, cov 9
     "geometry_msgs/msg/PoseStamped": 7,  # position 3, orientation 4 (x, y, z, w)
     "geometry_msgs/msg/PoseWithCovarianceStamped": 43,  # pose 7, cov 36
-    "nav_msgs/msg/Odometry": 85,  # pose 7, cov 36, twist 6, cov 36
+    ODOMETRY_TYPE: 85,  # pose 7, cov 36, twist 6, cov 36
 }
-HAS_CHILD_FRAME = {"nav_msgs/msg/Odometry"}
+HAS_CHILD_FRAME = {ODOMETRY_TYPE}
 
 
 def _string(text: str, offset: int) -> tuple[bytes, int]:

@@ -21,6 +21,7 @@ import numpy.typing as npt
 
 from inalign_core.alignment import AlignmentResult
 from inalign_core.navigation import NavOutput
+from inalign_core.pipeline import NavigationSession
 from inalign_core.rotation import (
     euler_to_quat,
     quat_conjugate,
@@ -162,6 +163,21 @@ def imu_data_rows(out: NavOutput, accel_m_s2: FloatArray, accel_var: float) -> F
     rows[:, 25:28] = accel_m_s2
     rows[:, 28:37] = (np.eye(3) * accel_var).reshape(9)
     return rows
+
+
+def navigation_imu_rows(
+    out: NavOutput, session: NavigationSession, t: FloatArray, f_raw: FloatArray, rate_hz: float
+) -> FloatArray:
+    """`imu/data` rows of a session's outputs, as the strapdown node and the replay write them.
+
+    ``t`` (N,) and ``f_raw`` (N, 3) are the raw samples the session was given: each output
+    gets the calibrated reading of its own sample less the filter's accelerometer bias, with
+    the noise model's white-noise variance at ``rate_hz`` (1 Hz at least).
+    """
+    nav = session.navigator
+    accel = session.calibration.apply_accel(f_raw[np.searchsorted(t, out.stamp_s)])
+    accel_var = float(np.max(nav.noise.accel_vrw_m_s_sqrt_s) ** 2) * max(rate_hz, 1.0)
+    return imu_data_rows(out, accel - nav.accel_bias_m_s2, accel_var)
 
 
 def fill(message: Any, row: npt.ArrayLike) -> Any:

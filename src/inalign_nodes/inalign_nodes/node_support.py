@@ -44,7 +44,7 @@ from sensor_msgs.msg import Imu, MagneticField
 from inalign_core import strapdown
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
-from inalign_nodes.conversions import row_of
+from inalign_nodes.conversions import row_of, stamp_seconds
 from inalign_nodes.params import ParameterFileError, ParamSpec, check_value, resolve
 
 # Sensor streams: best effort (REP-2003 consumers) and deep enough that the filters, stalled
@@ -382,21 +382,19 @@ def run_nodes(
 
 # (stamp s, gyro (3,) rad/s, accel (3,) m/s², frame id) of an imu/data_raw message.
 ImuCallback = Callable[[float, FloatArray, FloatArray, str], None]
-# (stamp s, field (3,) T) of an imu/mag message.
-MagCallback = Callable[[float, FloatArray], None]
 
 
-def subscribe_sensors(
-    node: Node, on_imu: ImuCallback, on_mag: MagCallback, events: QosEvents
-) -> None:
+def subscribe_sensors(node: Node, on_imu: ImuCallback, mag: MagPairing, events: QosEvents) -> None:
     """imu/mag, then imu/data_raw, with sensor-data QoS (the order matters: see MagPairing).
+
+    Magnetometer samples go to ``mag``, for ``on_imu`` to take with its IMU sample.
 
     The messages are taken serialised and decoded by :class:`inalign_nodes.cdr.MessageDecoder`
     (the layout the replay reads from bags), which costs a fraction of building rclpy message
     objects; a message in another layout is deserialised by rclpy.
     """
-    imu_decoder = cdr.MessageDecoder("sensor_msgs/msg/Imu")
-    mag_decoder = cdr.MessageDecoder("sensor_msgs/msg/MagneticField")
+    imu_decoder = cdr.MessageDecoder(cdr.IMU_TYPE)
+    mag_decoder = cdr.MessageDecoder(cdr.MAG_TYPE)
 
     def imu_raw(raw: bytes) -> None:
         decoded = imu_decoder(raw)
@@ -409,7 +407,7 @@ def subscribe_sensors(
         decoded = mag_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, MagneticField)
-        on_mag(decoded[0], np.array(decoded[1][0:3]))
+        mag.add(decoded[0], np.array(decoded[1][0:3]))
 
     subscription = events.subscription
     node.create_subscription(
@@ -423,5 +421,5 @@ def subscribe_sensors(
 def _deserialised(raw: bytes, msg_type: Any) -> tuple[float, tuple[float, ...], str]:
     """(stamp, float fields, frame id) of a message rclpy deserialises."""
     message = deserialize_message(raw, msg_type)
-    stamp = float(message.header.stamp.sec) + float(message.header.stamp.nanosec) * 1e-9
+    stamp = stamp_seconds(message.header.stamp)
     return stamp, tuple(row_of(message).tolist()), message.header.frame_id

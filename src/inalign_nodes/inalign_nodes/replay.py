@@ -25,13 +25,14 @@ from inalign_core.imu import Calibration
 from inalign_core.pipeline import NavigationSession
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
-from inalign_nodes.bagio import IMU_TYPE, BagWriter, ImuBagReader
+from inalign_nodes.bagio import BagWriter, ImuBagReader
+from inalign_nodes.cdr import IMU_TYPE, ODOMETRY_TYPE
 from inalign_nodes.cli import EXIT_ALIGNMENT_FAILED, CliError, output_path
 from inalign_nodes.conversions import (
     alignment_row,
-    imu_data_rows,
     initial_pose_row,
     mounting_quaternion,
+    navigation_imu_rows,
     odometry_rows,
 )
 
@@ -40,7 +41,6 @@ POSE_TOPIC = "/alignment/initial_pose"
 ODOMETRY_TOPIC = "/odometry/ins"
 IMU_DATA_TOPIC = "/imu/data"
 POSE_COV_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
-ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 # Blocks this short while aligning give OUT/filter.npz one sample of the filter per block.
 ALIGNMENT_BLOCK = 100
 NAVIGATION_BLOCK = 8192
@@ -167,13 +167,7 @@ class Replay:
         if len(out) == 0:
             return
         odom = odometry_rows(out, self.q_base_imu)
-        nav = session.navigator
-        index = np.searchsorted(t, out.stamp_s)
-        accel = session.calibration.apply_accel(f[index]) - nav.accel_bias_m_s2
-        accel_var = float(np.max(self.noise_nav.accel_vrw_m_s_sqrt_s) ** 2) * max(
-            self.aligner.rate_hz, 1.0
-        )
-        imu = imu_data_rows(out, accel, accel_var)
+        imu = navigation_imu_rows(out, session, t, f, self.aligner.rate_hz)
         odom_block = cdr.encode(
             cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
         )

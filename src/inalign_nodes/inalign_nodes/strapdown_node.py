@@ -32,8 +32,8 @@ from inalign_core.pipeline import NavigationSession, NavSessionConfig
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
 from inalign_nodes.conversions import (
-    imu_data_rows,
     mounting_quaternion,
+    navigation_imu_rows,
     odometry_rows,
     result_from_row,
     row_of,
@@ -54,8 +54,6 @@ from inalign_nodes.node_support import (
     subscribe_sensors,
 )
 
-IMU_TYPE = "sensor_msgs/msg/Imu"
-ODOMETRY_TYPE = "nav_msgs/msg/Odometry"
 WAITING = "waiting_for_alignment"
 NAVIGATING = "navigating"
 # The IMU rate is the median step of the first usable stamps, as the Aligner estimates it.
@@ -130,7 +128,7 @@ class StrapdownNode(Node):
             Imu, "imu/data", OUTPUT_QOS, event_callbacks=self.events.publisher()
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        subscribe_sensors(self, self._on_imu, self._on_mag, self.events)
+        subscribe_sensors(self, self._on_imu, self.mag, self.events)
         self.create_subscription(
             Imu,
             "alignment/result",
@@ -154,9 +152,6 @@ class StrapdownNode(Node):
         return NAVIGATING if self.session is not None else WAITING
 
     # ---------------------------------------------------------------------------- input
-
-    def _on_mag(self, stamp: float, field_t: FloatArray) -> None:
-        self.mag.add(stamp, field_t)
 
     def _on_imu(self, stamp: float, gyro: FloatArray, accel: FloatArray, frame_id: str) -> None:
         self.imu_messages += 1
@@ -257,18 +252,14 @@ class StrapdownNode(Node):
         # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
         # what the latency is measured on.
         odom_cdr = cdr.encode(
-            cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame),
+            cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame),
             out.stamp_s,
             odometry_rows(out, self.q_base_imu),
         )
         for row in odom_cdr:
             self.pub_odom.publish(row.tobytes())
-        index = np.searchsorted(t, out.stamp_s)
-        accel = session.calibration.apply_accel(f[index]) - session.navigator.accel_bias_m_s2
-        rate = self.rate.rate_hz or 1.0
-        accel_var = float(np.max(self.noise.accel_vrw_m_s_sqrt_s) ** 2) * max(rate, 1.0)
-        imu = imu_data_rows(out, accel, accel_var)
-        for row in cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu):
+        imu = navigation_imu_rows(out, session, t, f, self.rate.rate_hz or 1.0)
+        for row in cdr.encode(cdr.layout(cdr.IMU_TYPE, self.frame_id), out.stamp_s, imu):
             self.pub_imu.publish(row.tobytes())
         self.published += len(out)
         self.last_pose_cov = out.pose_cov[-1]
