@@ -44,6 +44,8 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 		--event-handlers console_cohesion- summary+ status- > $(WS)/log/make-build.log 2>&1 \
 		|| { cat $(WS)/log/make-build.log; exit 1; }
 	@grep '^Summary' $(WS)/log/make-build.log
+	@echo "numba kernels into their cache (the first time: about half a minute)"
+	@$(ACTIVATE) && python -c "from inalign_core import filter_kernels; filter_kernels.warm_up()"
 	@touch $@
 
 demo: setup

@@ -351,19 +351,15 @@ import numpy as np
 t0 = time.perf_counter()
 import numba
 t1 = time.perf_counter()
-from inalign_core import strapdown
-kernel = strapdown.compiled_kernel()
-state = np.zeros(22)
-state[0] = 1.0
-corrections = np.r_[np.zeros(6), np.ones(6)]
-kernel(state, np.r_[np.zeros(6), 0.01], 0, 1, np.zeros(10), 0, False, corrections, np.zeros(9))
+from inalign_core import filter_kernels
+filter_kernels.warm_up()
 t2 = time.perf_counter()
 print(t1 - t0, t2 - t1)
 """
 
 
 def _numba_start_up() -> dict[str, float]:
-    """Seconds to import numba and to get the kernel at its first call (cache warm)."""
+    """Seconds to import numba and to load every kernel from its cache."""
     try:
         import numba  # noqa: F401
     except ImportError:
@@ -446,10 +442,12 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
         ]
         if "numba_import_s" in core:
             lines += [
-                f"numba start-up: import {core['numba_import_s']:.2f} s, kernel at its first "
-                f"call {core['numba_first_call_s']:.2f} s (from numba's cache; compiling it "
-                "the first time takes a few seconds more). By default the kernel is loaded "
-                "only after 50,000 samples in plain Python.",
+                f"numba start-up: import {core['numba_import_s']:.2f} s, the kernels "
+                f"(strapdown, filter epoch, outputs, GLRT) {core['numba_first_call_s']:.2f} s "
+                "from numba's cache (`filter_kernels.warm_up`; compiling them the first time "
+                "takes about half a minute, done by `make setup`). The nodes load them at "
+                "start; a replay of at least 50,000 samples too, shorter ones run the numpy "
+                "code.",
                 "",
             ]
     driver = results.get("driver")

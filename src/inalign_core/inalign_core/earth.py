@@ -232,18 +232,23 @@ class EnuFrame:
     Parameters
     ----------
     lla0 : array_like, shape (3,), reference point ``[lat_rad, lon_rad, h_m]``
+
+    Attributes
+    ----------
+    origin_ecef : (3,) ECEF coordinates of the reference point, m
+    c_ecef_enu : (3, 3) rotation with ``enu = (ecef - origin_ecef) @ c_ecef_enu``
     """
 
     def __init__(self, lla0: npt.ArrayLike) -> None:
         lat0, lon0, h0 = _reference(lla0)
-        self._origin_ecef = lla_to_ecef(lat0, lon0, h0)
-        self._c_ecef_enu = _c_ecef_enu(lat0, lon0)
+        self.origin_ecef = lla_to_ecef(lat0, lon0, h0)
+        self.c_ecef_enu = _c_ecef_enu(lat0, lon0)
 
     def from_lla(self, lla: npt.ArrayLike) -> FloatArray:
         """ENU coordinates (..., 3) m of geodetic points (..., 3) ``[lat_rad, lon_rad, h_m]``."""
         pts = _as_vectors(lla, "lla")
-        d = lla_to_ecef(pts[..., 0], pts[..., 1], pts[..., 2]) - self._origin_ecef
-        return _f64(d @ self._c_ecef_enu)
+        d = lla_to_ecef(pts[..., 0], pts[..., 1], pts[..., 2]) - self.origin_ecef
+        return _f64(d @ self.c_ecef_enu)
 
 
 def lla_to_enu(lla: npt.ArrayLike, lla0: npt.ArrayLike) -> FloatArray:

@@ -338,6 +338,22 @@ class ErrorStateEkf:
         self.accepted[meas.name] = self.accepted.get(meas.name, 0) + 1
         return UpdateResult(meas.name, True, nis, threshold)
 
+    def adopt(self, P: FloatArray, outcomes: list[tuple[str, bool]]) -> None:
+        """Take a prediction and gated updates computed elsewhere (the compiled epoch).
+
+        ``P`` is the covariance after them, ``outcomes`` the (name, accepted) of each
+        update in order; their estimates were fed back, so the error state is zero.
+        """
+        self.P = P
+        self.x = np.zeros(self.n_states)
+        self._updates_since_predict = 0
+        for name, accepted in outcomes:
+            if accepted:
+                self.accepted[name] = self.accepted.get(name, 0) + 1
+                self._updates_since_predict += 1
+            else:
+                self.rejected[name] = self.rejected.get(name, 0) + 1
+
     def reset_state(self) -> None:
         """Zero the error state after its estimate has been fed back."""
         self.x = np.zeros(self.n_states)

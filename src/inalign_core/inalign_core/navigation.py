@@ -22,7 +22,11 @@ rate on a pendulum swing (see the tests). The attitude covariance is that of the
 
 The per-sample work is one loop on plain floats (:func:`inalign_core.strapdown.mechanize`,
 compiled by numba when it is installed, with the same numbers); the filter runs only at
-its epochs, and the outputs are built for a whole batch at once.
+its epochs, and the outputs are built for a whole batch at once. With
+``strapdown.use_compiled("compiled")`` (the nodes, long replays) a Navigator made from then
+on runs its filter epochs and outputs as compiled kernels too
+(:mod:`inalign_core.filter_kernels`: the same numbers to rounding, a fraction of the
+numpy calls per sample).
 
 Two details keep the covariance honest at rest. The system matrix uses the known specific
 force (gravity) and rate (Earth rate) instead of the measured ones: measured noise used as a
@@ -42,8 +46,9 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core import aiding, earth, ekf
+from inalign_core import aiding, earth, ekf, filter_kernels
 from inalign_core import error_model as em
+from inalign_core import strapdown as strapdown_loop
 from inalign_core.imu import NoiseModel
 from inalign_core.rotation import quat_conjugate, quat_rotate, quat_to_dcm, skew
 from inalign_core.strapdown import Strapdown
@@ -406,6 +411,24 @@ class Navigator:
         )
         self._epoch_record = self._record(self._start_stamp, F0, self.model.noise_density(C0))
         self._g_cache = (math.nan, math.nan, 0.0)
+        # The compiled filter epoch and outputs when chosen (strapdown.use_compiled
+        # "compiled"), for the Navigator's whole life: its numbers never depend on chunking.
+        self._kernels = filter_kernels.load() if strapdown_loop.compiled_chosen() else None
+        fk = filter_kernels
+        params = np.zeros(fk.PARAMS_SIZE)
+        params[fk.P_ZARU_FLOOR_VAR] = cfg.zaru_sigma_floor_rad_s**2
+        params[fk.P_ZUPT_VAR] = cfg.zupt_sigma_m_s**2
+        params[fk.P_HOLD_VAR] = cfg.position_hold_sigma_m**2
+        params[fk.P_DECLINATION] = cfg.declination_rad
+        params[fk.P_MAG_VAR] = cfg.mag_sigma_rad**2
+        params[fk.P_GYRO_WHITE_VAR : fk.P_GYRO_WHITE_VAR + 3] = self._gyro_white_var
+        params[fk.P_GATES + 1] = self.ekf.gate_threshold(1)
+        params[fk.P_GATES + 3] = self.ekf.gate_threshold(3)
+        self._kernel_params = params
+        self._kernel_frame = np.concatenate(
+            [self._gyro_white_var, self._enu.origin_ecef, self._enu.c_ecef_enu.ravel()]
+        )
+        self._kernel_series: tuple[_Epoch, FloatArray] | None = None
 
     # --- state ---------------------------------------------------------------------------
 
@@ -706,13 +729,18 @@ class Navigator:
             f_b = (f_b_raw - np.array(self._ba)) / (1.0 + np.array(self._sa))
         F = self.model.system_matrix(C_mean, f_n, v, lat, h, omega_ib_flu_rad_s=w_b, f_flu_m_s2=f_b)
         Qc = self.model.noise_density(C_mean)
-        if T <= 0.05:
+        kernels = self._kernels if T <= 1.0 and not self.ekf.x.any() else None
+        if kernels is not None:
+            pass  # the prediction is part of the compiled epoch below
+        elif T <= 0.05:
             Phi, Qd = em.discretize(F, Qc, T, order=2)
+            self.ekf.predict(Phi, Qd)
         elif T <= 1.0:
             Phi, Qd = em.discretize(F, Qc, T, order=3)
+            self.ekf.predict(Phi, Qd)
         else:
             Phi, Qd = em.van_loan(F, Qc, T)
-        self.ekf.predict(Phi, Qd)
+            self.ekf.predict(Phi, Qd)
         self.stats.filter_steps += 1
         self._C_prev_epoch = C_now
         self._acc_dt = 0.0
@@ -722,6 +750,15 @@ class Navigator:
             self._hold_lla = (lat, lon, h)
         self._was_static = static
         use_mag = mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9
+        if use_mag:
+            self._last_mag_stamp = stamp
+            self._pending_mag = None
+        if kernels is not None:
+            self._compiled_epoch(
+                kernels, T, F, Qc, static, mag if use_mag else None, row, C_mean, w_b_raw, T_acc
+            )
+            self._epoch_record = self._record(stamp, F, Qc)
+            return
         if not (static or use_mag):
             self._epoch_record = self._record(stamp, F, Qc)
             return
@@ -779,8 +816,6 @@ class Navigator:
                     )
                 )
         if use_mag and mag is not None:
-            self._last_mag_stamp = stamp
-            self._pending_mag = None
             try:
                 meas = aiding.magnetic_heading(
                     np.array(mag), _dcm(state.q_enu_flu), cfg.declination_rad, cfg.mag_sigma_rad, n
@@ -800,6 +835,68 @@ class Navigator:
                 self._sa = state.accel_scale.tolist()
             self._C_prev_epoch = _dcm(state.q_enu_flu)
         self._epoch_record = self._record(stamp, F, Qc)
+
+    def _compiled_epoch(
+        self,
+        kernels: filter_kernels.Kernels,
+        T: float,
+        F: FloatArray,
+        Qc: FloatArray,
+        static: bool,
+        mag: list[float] | None,
+        row: list[float],
+        C_mean: FloatArray,
+        w_b_raw: FloatArray,
+        T_acc: float,
+    ) -> None:
+        """The prediction and aiding of :meth:`_filter_epoch` in one compiled call."""
+        cfg = self.config
+        fk = filter_kernels
+        flags = [2 if T <= 0.05 else 3, 0, 0, 0, 0, int(mag is not None)]
+        if static:
+            if cfg.zaru_when_static and T_acc > 0.0:
+                flags[fk.F_ZARU] = 1
+                flags[fk.F_ZARU_CROSS] = int(T_acc == T)
+            flags[fk.F_ZUPT] = int(cfg.zupt_when_static)
+            flags[fk.F_HOLD] = int(cfg.position_hold_when_static and self._hold_lla is not None)
+        params = self._kernel_params
+        params[fk.P_T] = T
+        params[fk.P_T_ACC] = T_acc
+        params[fk.P_W_B_RAW : fk.P_W_B_RAW + 3] = w_b_raw
+        if self._hold_lla is not None:
+            params[fk.P_HOLD_LLA : fk.P_HOLD_LLA + 3] = self._hold_lla
+        if mag is not None:
+            params[fk.P_MAG : fk.P_MAG + 3] = mag
+        params[fk.P_C_MEAN : fk.P_C_MEAN + 9] = C_mean.ravel()
+        s = np.array([*row, *self._bg, *self._ba, *self._sg, *self._sa])
+        report = np.empty(8)
+        P = kernels.filter_epoch(
+            self.ekf.P, F, Qc, s, params, np.array(flags, dtype=np.int64), report
+        )
+        outcomes = []
+        for name, outcome in zip(fk.MEASUREMENT_NAMES, report[0:4].tolist(), strict=True):
+            if outcome == filter_kernels.UNUSABLE:
+                self.stats.mag_unusable += 1
+            elif outcome in (filter_kernels.ACCEPTED, filter_kernels.REJECTED):
+                outcomes.append((name, outcome == filter_kernels.ACCEPTED))
+            elif outcome != filter_kernels.SKIPPED:
+                self.ekf.adopt(P, outcomes)
+                problem = (
+                    "innovation is not finite"
+                    if outcome == filter_kernels.NOT_FINITE
+                    else "innovation covariance is not positive definite"
+                )
+                raise ekf.EkfError(f"measurement {name!r}: {problem}")
+        self.ekf.adopt(P, outcomes)
+        if any(accepted for _, accepted in outcomes):
+            sd = self._strapdown
+            sd.set_filter_state(s[0:4], s[4:7], float(s[7]), float(s[8]), float(s[9]))
+            self._bg = s[10:13].tolist()
+            self._ba = s[13:16].tolist()
+            if cfg.scale_factors:
+                self._sg = s[16:19].tolist()
+                self._sa = s[19:22].tolist()
+            self._C_prev_epoch = _dcm(s[0:4])
 
     def _gravity(self, lat: float, h: float) -> float:
         """Normal gravity, recomputed only when the position has moved (about 1e-9 relative)."""
@@ -893,6 +990,65 @@ class Navigator:
         twist = 0.5 * (twist + np.swapaxes(twist, 1, 2))
         return pose, twist
 
+    def _compiled_outputs(
+        self,
+        kernels: filter_kernels.Kernels,
+        t: FloatArray,
+        w: FloatArray,
+        out_index: list[int],
+        rows: FloatArray,
+        out_epoch: list[int],
+        covs: list[_Epoch],
+    ) -> NavOutput:
+        """:meth:`_outputs` in one compiled call (:func:`filter_kernels.outputs`)."""
+        fk = filter_kernels
+        k = rows.shape[0]
+        index = np.array(out_index, dtype=np.intp)
+        stamps = t[index]
+        samples = np.empty((k, 14))
+        samples[:, 0:10] = rows
+        samples[:, 10:13] = w[index]
+        epoch_stamps = [r.stamp_s for r in covs]
+        tau = samples[:, 13]
+        tau[:] = stamps
+        tau -= np.array(epoch_stamps)[out_epoch]
+        # Covariance series of the epochs with samples after them (the last one is kept:
+        # sample by sample, the calls until the next epoch need the same).
+        series = np.zeros((len(covs), 4, 144))
+        cached = self._kernel_series
+        later = set(np.array(out_epoch)[tau > 0.0].tolist()) if k > 1 else set()
+        if k == 1 and tau[0] > 0.0:
+            later = {out_epoch[0]}
+        for e in later:
+            record = covs[e]
+            if cached is not None and cached[0] is record:
+                series[e] = cached[1]
+            else:
+                kernels.covariance_series(record.F, record.P, record.Qc, series[e])
+                cached = (record, series[e].copy())
+        self._kernel_series = cached
+        epochs = np.array([[*r.gyro_bias, *r.gyro_scale, r.dt] for r in covs])
+        out = np.empty((k, fk.OUT_SIZE))
+        kernels.outputs(
+            samples,
+            np.array(out_epoch, dtype=np.int64),
+            np.array([r.P for r in covs]),
+            series,
+            epochs,
+            self._kernel_frame,
+            out,
+        )
+        return NavOutput(
+            stamp_s=stamps,
+            q_enu_flu=rows[:, 0:4],
+            pos_enu_m=out[:, fk.OUT_POS : fk.OUT_POS + 3],
+            vel_enu_m_s=rows[:, 4:7],
+            vel_body_m_s=out[:, fk.OUT_VEL_BODY : fk.OUT_VEL_BODY + 3],
+            omega_body_rad_s=out[:, fk.OUT_OMEGA_BODY : fk.OUT_OMEGA_BODY + 3],
+            pose_cov=out[:, fk.OUT_POSE : fk.OUT_POSE + 36].reshape(k, 6, 6),
+            twist_cov=out[:, fk.OUT_TWIST : fk.OUT_TWIST + 36].reshape(k, 6, 6),
+        )
+
     def _outputs(
         self,
         t: FloatArray,
@@ -904,6 +1060,8 @@ class Navigator:
     ) -> NavOutput:
         k = len(out_index)
         rows = np.array(states, dtype=np.float64).reshape(k, 10)
+        if self._kernels is not None and k:
+            return self._compiled_outputs(self._kernels, t, w, out_index, rows, out_epoch, covs)
         q = rows[:, 0:4]
         v = rows[:, 4:7]
         lla = rows[:, 7:10]

@@ -55,6 +55,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy import special
 
+from inalign_core import filter_kernels, strapdown
 from inalign_core.imu import STANDARD_GRAVITY_M_S2, ImuSample, NoiseModel
 from inalign_core.types import FloatArray
 
@@ -472,6 +473,20 @@ class WindowDecision:
         self._w = config.window
         self._gyro_tail = np.empty((0, 3))
         self._accel_tail = np.empty((0, 3))
+        # The compiled statistic when chosen (strapdown.use_compiled), with its settings.
+        self._kernels = filter_kernels.load() if strapdown.compiled_chosen() else None
+        bias = np.broadcast_to(np.asarray(config.gyro_bias_rad_s, dtype=np.float64), (3,))
+        self._kernel_config = np.array(
+            [
+                float(config.window),
+                *bias.tolist(),
+                config.gyro_bias_tolerance_rad_s,
+                config.gravity_m_s2,
+                config.gravity_tolerance_m_s2,
+                config.sigma_gyro_rad_s**2,
+                config.sigma_accel_m_s2**2,
+            ]
+        )
 
     def update(
         self, gyro_rad_s: FloatArray, accel_m_s2: FloatArray
@@ -484,7 +499,11 @@ class WindowDecision:
             w = self._w
             gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
             accel = np.concatenate((self._accel_tail, accel_m_s2))
-            stat = glrt_statistic(gyro, accel, self.config)
+            if self._kernels is None:
+                stat = glrt_statistic(gyro, accel, self.config)
+            else:
+                stat = np.empty(max(gyro.shape[0] - w + 1, 0))
+                self._kernels.glrt_windows(gyro, accel, self._kernel_config, stat)
             if stat.size:
                 statistic[k - stat.size :] = stat
             self._gyro_tail = gyro[-(w - 1) :].copy()

@@ -280,7 +280,9 @@ class Strapdown:
         as in :meth:`set_state`.
         """
         s = self._s
-        s[0:4] = (q_enu_flu / float(np.linalg.norm(q_enu_flu))).tolist()
+        w, x, y, z = q_enu_flu.tolist()
+        norm = sqrt(w * w + x * x + y * y + z * z)
+        s[0:4] = [w / norm, x / norm, y / norm, z / norm]
         s[4:7] = v_enu.tolist()
         s[7] = float(lat_rad)
         s[8] = float(lon_rad)
@@ -975,6 +977,17 @@ def compiled_kernel() -> Callable[..., None] | None:
     loaded once the process has integrated a few tens of thousands of samples.
     """
     return _KERNEL.load()
+
+
+def compiled_chosen() -> bool:
+    """Whether "compiled" was chosen (:func:`use_compiled`): the Navigators made from now on
+    also run their filter epochs and outputs compiled (:mod:`inalign_core.filter_kernels`)."""
+    return _KERNEL.mode == "compiled"
+
+
+def compiled_pays_off(samples: int) -> bool:
+    """Whether a run of this many samples is long enough for numba's start-up cost."""
+    return samples >= _COMPILE_AFTER
 
 
 def use_compiled(mode: str) -> bool:

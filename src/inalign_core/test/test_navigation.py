@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -334,6 +335,19 @@ def test_navigation_follows_an_exact_pendulum_swing() -> None:
     )
 
 
+@pytest.fixture(params=["python", "compiled"])
+def code(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The Navigators of the test run the numpy code or the compiled kernels."""
+    from inalign_core import strapdown
+
+    try:
+        if not strapdown.use_compiled(request.param) and request.param == "compiled":
+            pytest.skip("numba is not installed")
+        yield request.param
+    finally:
+        strapdown.use_compiled("auto")
+
+
 @pytest.mark.parametrize(
     "config",
     [
@@ -343,7 +357,9 @@ def test_navigation_follows_an_exact_pendulum_swing() -> None:
     ],
     ids=["imu-rate", "moving-10hz"],
 )
-def test_batch_chunks_and_single_steps_give_identical_outputs(config: nav.NavConfig) -> None:
+def test_batch_chunks_and_single_steps_give_identical_outputs(
+    config: nav.NavConfig, code: str
+) -> None:
     stamps, gyro, accel, mag, static = _moving_record()
     static = static.copy()
     static[702:760] = True

@@ -41,7 +41,7 @@ from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 
-from inalign_core import strapdown
+from inalign_core import filter_kernels, strapdown
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
 from inalign_nodes.conversions import row_of, stamp_seconds
@@ -298,9 +298,9 @@ CONFIG_ERRORS: tuple[type[BaseException], ...] = (
 def init_ros(argv: Sequence[str] | None) -> threading.Event:
     """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event.
 
-    The strapdown loop stays plain Python in a node: it integrates one sample per call,
-    where numba's kernel gains nothing, and loading it mid-run would stall the callbacks
-    for a second.
+    The strapdown, the filter epochs and the outputs run compiled when numba is installed
+    (far fewer numpy calls per sample than the plain code); they are compiled, or loaded from
+    numba's cache, here, before any callback runs, not in the first callbacks.
 
     rclpy's own handlers shut the context down from under a running executor, whose take
     of a message then fails with a traceback; here the spin loop sees the event, returns,
@@ -310,7 +310,8 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
         args=list(argv) if argv is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
     )
-    strapdown.use_compiled("python")
+    strapdown.use_compiled("compiled")
+    filter_kernels.warm_up()
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: object) -> None:

@@ -20,6 +20,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from inalign_core import error_model as em
+from inalign_core import filter_kernels, strapdown
 from inalign_core.alignment import Aligner, AlignmentResult
 from inalign_core.imu import Calibration
 from inalign_core.pipeline import NavigationSession
@@ -241,6 +242,11 @@ def run(args: argparse.Namespace) -> int:
         args.bag, imu_topic=args.imu_topic, mag_topic=args.mag_topic, block_size=ALIGNMENT_BLOCK
     ) as reader:
         progress = Progress(reader.duration_s)
+        if strapdown.compiled_pays_off(reader.imu_message_count):
+            # A long bag: the compiled strapdown, filter epochs and outputs from the start
+            # (a Navigator keeps the code it was made with).
+            strapdown.use_compiled("compiled")
+            filter_kernels.warm_up()
         with output_path(args.output, overwrite=args.overwrite) as out_dir:
             out_dir.mkdir()
             with replay.open_writer(out_dir / "bag", args.storage) as writer:

@@ -1,0 +1,696 @@
+"""The Navigator's filter epoch and per-sample outputs as loops that numba compiles.
+
+The numpy code of :mod:`inalign_core.navigation`, :mod:`inalign_core.ekf` and
+:mod:`inalign_core.aiding` is the reference; these functions do the same arithmetic on
+float64 arrays in one compiled call each: a filter epoch (the order-2/3 Van Loan series and
+the prediction, then the gated ZARU, ZUPT, position-hold and magnetometer-heading updates,
+each fed back into the state before the next is formed) and the outputs of a batch of
+samples (each sample's covariance carried from its epoch, its body-frame twist, its ENU
+position). They agree with the numpy code to rounding (the tests compare them); the
+covariance update is the Joseph form written out for a rank-m gain, ``P - K W^T - W K^T +
+K S K^T`` with ``W = P H^T + M``, which is the same expression as ``(I - KH) P (I - KH)^T +
+K R K^T`` with the cross-covariance terms, in O(n^2 m) instead of O(n^3).
+
+Which code runs is fixed when a Navigator is made (``strapdown.use_compiled("compiled")``
+chooses these kernels), so the outputs of a run never depend on how its input was chunked.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from inalign_core import earth, strapdown
+from inalign_core.types import FloatArray
+
+IntArray = npt.NDArray[np.int64]
+
+# Per-measurement outcomes of :func:`filter_epoch` (its ``status`` array, one slot each).
+SKIPPED, ACCEPTED, REJECTED, UNUSABLE, NOT_POSITIVE_DEFINITE, NOT_FINITE = range(6)
+ZARU, ZUPT, POSITION_HOLD, MAG_HEADING = range(4)
+MEASUREMENT_NAMES = ("zaru", "zupt", "position_hold", "mag_heading")
+
+# The state vector of :func:`filter_epoch`: q (0:4), v_enu (4:7), lat, lon, h (7:10),
+# gyro bias (10:13), accel bias (13:16), gyro scale (16:19), accel scale (19:22).
+STATE_SIZE = 22
+
+_A = earth.A
+_E2 = earth.E2
+_OMEGA_E = earth.OMEGA_E
+_MIN_HORIZONTAL_FRACTION2 = 0.05**2  # as aiding._MIN_HORIZONTAL_FRACTION
+
+
+def _dcm(s: FloatArray, C: FloatArray) -> None:
+    """``C_enu_flu`` of the quaternion ``s[0:4]`` into ``C`` (3, 3)."""
+    w, x, y, z = s[0], s[1], s[2], s[3]
+    C[0, 0] = 1.0 - 2.0 * (y * y + z * z)
+    C[0, 1] = 2.0 * (x * y - w * z)
+    C[0, 2] = 2.0 * (x * z + w * y)
+    C[1, 0] = 2.0 * (x * y + w * z)
+    C[1, 1] = 1.0 - 2.0 * (x * x + z * z)
+    C[1, 2] = 2.0 * (y * z - w * x)
+    C[2, 0] = 2.0 * (x * z - w * y)
+    C[2, 1] = 2.0 * (y * z + w * x)
+    C[2, 2] = 1.0 - 2.0 * (x * x + y * y)
+
+
+def _matmul(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
+    """``out = a @ b``, skipping the zeros of ``a`` (the system matrix is sparse)."""
+    rows, inner = a.shape
+    cols = b.shape[1]
+    for i in range(rows):
+        for j in range(cols):
+            out[i, j] = 0.0
+        for k in range(inner):
+            aik = a[i, k]
+            if aik != 0.0:
+                for j in range(cols):
+                    out[i, j] += aik * b[k, j]
+
+
+def _matmul_bt(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
+    """``out = a @ b.T``, skipping the zeros of ``a``."""
+    rows, inner = a.shape
+    cols = b.shape[0]
+    for i in range(rows):
+        for j in range(cols):
+            out[i, j] = 0.0
+        for k in range(inner):
+            aik = a[i, k]
+            if aik != 0.0:
+                for j in range(cols):
+                    out[i, j] += aik * b[j, k]
+
+
+def _predict(P: FloatArray, F: FloatArray, Qc: FloatArray, T: float, order: int) -> FloatArray:
+    """``Phi P Phi^T + Qd`` by the truncated Van Loan series (:func:`error_model.discretize`).
+
+    ``G_j = (F T)^j / j!``, ``Phi = sum G_j``, ``Qd = T sum_jk G_j Qc G_k^T / (j + k + 1)``.
+    """
+    n = F.shape[0]
+    G = np.empty((order + 1, n, n))
+    for i in range(n):
+        for j in range(n):
+            G[0, i, j] = 1.0 if i == j else 0.0
+            G[1, i, j] = F[i, j] * T
+    for k in range(2, order + 1):
+        _matmul(G[k - 1], G[1], G[k])
+        G[k] *= 1.0 / k
+    Phi = G[0] + G[1]
+    for k in range(2, order + 1):
+        Phi += G[k]
+    GQ = np.empty((order + 1, n, n))
+    for j in range(order + 1):
+        _matmul(G[j], Qc, GQ[j])
+    Qd = np.zeros((n, n))
+    B = np.empty((n, n))
+    C = np.empty((n, n))
+    for k in range(order + 1):
+        # B_k = sum_j GQ_j / (j + k + 1); Qd += B_k G_k^T = (G_k B_k^T)^T.
+        B[:, :] = 0.0
+        for j in range(order + 1):
+            B += GQ[j] * (1.0 / (j + k + 1))
+        _matmul_bt(G[k], B, C)
+        Qd += C.T
+    X = np.empty((n, n))
+    _matmul(Phi, P, X)
+    # (Phi X^T) = (X Phi^T)^T; symmetrised below.
+    Pn = np.empty((n, n))
+    _matmul_bt(Phi, X, Pn)
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            out[i, j] = 0.5 * (Pn[i, j] + Pn[j, i]) + T * 0.5 * (Qd[i, j] + Qd[j, i])
+    return out
+
+
+def _update(
+    P: FloatArray,
+    x: FloatArray,
+    H: FloatArray,
+    R: FloatArray,
+    y: FloatArray,
+    M: FloatArray,
+    use_m: bool,
+    threshold: float,
+    nis_out: FloatArray,
+    slot: int,
+) -> int:
+    """Gated update of ``P`` and ``x`` in place (:meth:`ekf.ErrorStateEkf.update`)."""
+    n = P.shape[0]
+    m = y.shape[0]
+    for a in range(m):
+        if not math.isfinite(y[a]):
+            return NOT_FINITE
+    W = np.zeros((n, m))
+    for a in range(m):
+        for k in range(n):
+            h = H[a, k]
+            if h != 0.0:
+                for i in range(n):
+                    W[i, a] += P[i, k] * h
+    S = np.empty((m, m))
+    for a in range(m):
+        for b in range(m):
+            s = R[a, b]
+            for k in range(n):
+                h = H[a, k]
+                if h != 0.0:
+                    s += h * W[k, b]
+            S[a, b] = s
+    if use_m:
+        HM = np.zeros((m, m))
+        for a in range(m):
+            for b in range(m):
+                for k in range(n):
+                    HM[a, b] += H[a, k] * M[k, b]
+        for a in range(m):
+            for b in range(m):
+                S[a, b] += HM[a, b] + HM[b, a]
+        W += M
+    S_inv = np.empty((m, m))
+    if m == 1:
+        if not S[0, 0] > 0.0:
+            return NOT_POSITIVE_DEFINITE
+        S_inv[0, 0] = 1.0 / S[0, 0]
+    else:
+        a_, b_, c_ = S[0, 0], S[0, 1], S[0, 2]
+        d_, e_, f_ = S[1, 1], S[1, 2], S[2, 2]
+        c00 = d_ * f_ - e_ * e_
+        c01 = c_ * e_ - b_ * f_
+        c02 = b_ * e_ - c_ * d_
+        det = a_ * c00 + b_ * c01 + c_ * c02
+        if not (a_ > 0.0 and a_ * d_ - b_ * b_ > 0.0 and det > 0.0):
+            return NOT_POSITIVE_DEFINITE
+        inv_det = 1.0 / det
+        S_inv[0, 0] = c00 * inv_det
+        S_inv[0, 1] = S_inv[1, 0] = c01 * inv_det
+        S_inv[0, 2] = S_inv[2, 0] = c02 * inv_det
+        S_inv[1, 1] = (a_ * f_ - c_ * c_) * inv_det
+        S_inv[1, 2] = S_inv[2, 1] = (b_ * c_ - a_ * e_) * inv_det
+        S_inv[2, 2] = (a_ * d_ - b_ * b_) * inv_det
+    S_inv_y = np.zeros(m)
+    for a in range(m):
+        for b in range(m):
+            S_inv_y[a] += S_inv[a, b] * y[b]
+    nis = 0.0
+    for a in range(m):
+        nis += y[a] * S_inv_y[a]
+    nis_out[slot] = nis
+    if not nis <= threshold:
+        return REJECTED
+    K = np.zeros((n, m))
+    for i in range(n):
+        for a in range(m):
+            for b in range(m):
+                K[i, a] += W[i, b] * S_inv[b, a]
+        for b in range(m):
+            x[i] += W[i, b] * S_inv_y[b]
+    # P - K W^T - W K^T + K S K^T, symmetrised.
+    KS = np.zeros((n, m))
+    for i in range(n):
+        for a in range(m):
+            for b in range(m):
+                KS[i, a] += K[i, b] * S[b, a]
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            v = P[i, j]
+            for a in range(m):
+                v += KS[i, a] * K[j, a] - K[i, a] * W[j, a] - W[i, a] * K[j, a]
+            Pn[i, j] = v
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.5 * (Pn[i, j] + Pn[j, i])
+            P[i, j] = v
+            P[j, i] = v
+    return ACCEPTED
+
+
+def _feed_back(x: FloatArray, s: FloatArray, n: int) -> None:
+    """Apply the error state to the state vector and zero it (:func:`ekf.feed_back`)."""
+    lat, h = s[7], s[9]
+    sl = math.sin(lat)
+    w2 = 1.0 - _E2 * sl * sl
+    rn = _A / math.sqrt(w2)
+    rm = rn * (1.0 - _E2) / w2
+    s[7] = lat - x[1] / (rm + h)
+    s[8] -= x[0] / ((rn + h) * math.cos(lat))
+    s[9] = h - x[2]
+    for i in range(3):
+        s[4 + i] -= x[3 + i]
+        s[10 + i] += x[9 + i]
+        s[13 + i] += x[12 + i]
+    if n == 21:
+        for i in range(3):
+            s[16 + i] += x[15 + i]
+            s[19 + i] += x[18 + i]
+    # q <- rotvec_to_quat(phi) (x) q, normalised (ekf.correct_attitude).
+    px, py, pz = x[6], x[7], x[8]
+    t2 = px * px + py * py + pz * pz
+    if t2 < 1e-8:
+        dw = 1.0 - t2 / 8.0 + t2 * t2 / 384.0
+        k = 0.5 - t2 / 48.0 + t2 * t2 / 3840.0
+    else:
+        t = math.sqrt(t2)
+        dw = math.cos(0.5 * t)
+        k = math.sin(0.5 * t) / t
+    dx, dy, dz = k * px, k * py, k * pz
+    w, qx, qy, qz = s[0], s[1], s[2], s[3]
+    r0 = dw * w - dx * qx - dy * qy - dz * qz
+    r1 = dw * qx + dx * w + dy * qz - dz * qy
+    r2 = dw * qy - dx * qz + dy * w + dz * qx
+    r3 = dw * qz + dx * qy - dy * qx + dz * w
+    inv = 1.0 / math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
+    s[0] = r0 * inv
+    s[1] = r1 * inv
+    s[2] = r2 * inv
+    s[3] = r3 * inv
+    x[:] = 0.0
+
+
+# Layout of :func:`filter_epoch`'s ``params`` (few arguments: numba's call overhead grows
+# with their number, about 0.7 us each).
+P_T, P_T_ACC, P_ZARU_FLOOR_VAR, P_ZUPT_VAR, P_HOLD_VAR, P_DECLINATION, P_MAG_VAR = range(7)
+P_W_B_RAW, P_GYRO_WHITE_VAR, P_HOLD_LLA, P_MAG, P_GATES, P_C_MEAN = 7, 10, 13, 16, 19, 23
+PARAMS_SIZE = 32
+# ``flags``: series order, then 1 to apply ZARU, its cross-covariance, ZUPT, position hold,
+# magnetometer heading.
+F_ORDER, F_ZARU, F_ZARU_CROSS, F_ZUPT, F_HOLD, F_MAG = range(6)
+
+
+def filter_epoch(
+    P: FloatArray,
+    F: FloatArray,
+    Qc: FloatArray,
+    s: FloatArray,
+    params: FloatArray,
+    flags: IntArray,
+    report: FloatArray,
+) -> FloatArray:
+    """One filter epoch: prediction over ``T`` seconds, then the aiding; returns the new P.
+
+    ``P`` is not modified (the outputs keep references to earlier covariances); the state
+    ``s`` (:data:`STATE_SIZE` floats) is corrected in place after every accepted update.
+    ``params`` (:data:`PARAMS_SIZE`) and ``flags`` as laid out above; ``params[P_GATES +
+    m]`` is the gate of an m-dimensional measurement. ``report[i]`` gets the outcome of
+    measurement i (:data:`ZARU` ... :data:`MAG_HEADING`), ``report[4 + i]`` its NIS; after
+    a NOT_FINITE or NOT_POSITIVE_DEFINITE outcome the epoch stops there.
+    """
+    n = P.shape[0]
+    T = params[P_T]
+    T_acc = params[P_T_ACC]
+    Pn = _predict(P, F, Qc, T, flags[F_ORDER])
+    x = np.zeros(n)
+    status = np.zeros(4, dtype=np.int64)
+    nis = report[4:8]
+    nis[:] = math.nan
+    C = np.empty((3, 3))
+    C_mean = params[P_C_MEAN : P_C_MEAN + 9].reshape((3, 3))
+    w_b_raw = params[P_W_B_RAW : P_W_B_RAW + 3]
+    gyro_white_var = params[P_GYRO_WHITE_VAR : P_GYRO_WHITE_VAR + 3]
+    gate1, gate3 = params[P_GATES + 1], params[P_GATES + 3]
+    empty_m = np.zeros((n, 3))
+    if flags[F_ZARU]:
+        # Zero angular rate (aiding.zero_angular_rate), first after the prediction: its
+        # noise is the gyro noise that drove the attitude over the interval (cross term).
+        _dcm(s, C)
+        lat = s[7]
+        wi1, wi2 = _OMEGA_E * math.cos(lat), _OMEGA_E * math.sin(lat)
+        H = np.zeros((3, n))
+        R = np.zeros((3, 3))
+        y = np.empty(3)
+        for a in range(3):
+            w_corr = (w_b_raw[a] - s[10 + a]) / (1.0 + s[16 + a])
+            w_ie_b = C[1, a] * wi1 + C[2, a] * wi2
+            y[a] = w_corr - w_ie_b
+            H[a, 9 + a] = 1.0
+            # C_bn [w_ie x], [w_ie x] = [[0, -wi2, wi1], [wi2, 0, 0], [-wi1, 0, 0]]
+            H[a, 6] = C[1, a] * wi2 - C[2, a] * wi1
+            H[a, 7] = -C[0, a] * wi2
+            H[a, 8] = C[0, a] * wi1
+            if n == 21:
+                H[a, 15 + a] = w_ie_b
+            sigma = math.sqrt(gyro_white_var[a] / T_acc + params[P_ZARU_FLOOR_VAR])
+            R[a, a] = sigma * sigma
+        M = empty_m
+        if flags[F_ZARU_CROSS]:
+            # E[w v^T] = (I + F T/2 + F^2 T^2/6 + F^3 T^3/24) G_g q, G_g = -C_nb on phi.
+            Gq = np.zeros((n, 3))
+            for i in range(3):
+                for a in range(3):
+                    Gq[6 + i, a] = -C_mean[i, a] * gyro_white_var[a]
+            FGq = np.empty((n, 3))
+            F2Gq = np.empty((n, 3))
+            F3Gq = np.empty((n, 3))
+            _matmul(F, Gq, FGq)
+            _matmul(F, FGq, F2Gq)
+            _matmul(F, F2Gq, F3Gq)
+            M = Gq + FGq * (0.5 * T) + F2Gq * (T * T / 6.0) + F3Gq * (T**3 / 24.0)
+        status[ZARU] = _update(Pn, x, H, R, y, M, flags[F_ZARU_CROSS] != 0, gate3, nis, ZARU)
+        if status[ZARU] == ACCEPTED:
+            _feed_back(x, s, n)
+        elif status[ZARU] != REJECTED:
+            return _report(status, report, Pn)
+    if flags[F_ZUPT]:
+        H = np.zeros((3, n))
+        R = np.zeros((3, 3))
+        y = np.empty(3)
+        for a in range(3):
+            H[a, 3 + a] = 1.0
+            R[a, a] = params[P_ZUPT_VAR]
+            y[a] = s[4 + a]
+        status[ZUPT] = _update(Pn, x, H, R, y, empty_m, False, gate3, nis, ZUPT)
+        if status[ZUPT] == ACCEPTED:
+            _feed_back(x, s, n)
+        elif status[ZUPT] != REJECTED:
+            return _report(status, report, Pn)
+    if flags[F_HOLD]:
+        # Position hold: ENU metres from the held point, to first order (_local_offset).
+        lat = s[7]
+        sl = math.sin(lat)
+        w2 = 1.0 - _E2 * sl * sl
+        rn = _A / math.sqrt(w2)
+        rm = rn * (1.0 - _E2) / w2
+        H = np.zeros((3, n))
+        R = np.zeros((3, 3))
+        y = np.empty(3)
+        hold = params[P_HOLD_LLA : P_HOLD_LLA + 3]
+        y[0] = (s[8] - hold[1]) * (rn + s[9]) * math.cos(lat)
+        y[1] = (lat - hold[0]) * (rm + s[9])
+        y[2] = s[9] - hold[2]
+        for a in range(3):
+            H[a, a] = 1.0
+            R[a, a] = params[P_HOLD_VAR]
+        status[POSITION_HOLD] = _update(Pn, x, H, R, y, empty_m, False, gate3, nis, POSITION_HOLD)
+        if status[POSITION_HOLD] == ACCEPTED:
+            _feed_back(x, s, n)
+        elif status[POSITION_HOLD] != REJECTED:
+            return _report(status, report, Pn)
+    if flags[F_MAG]:
+        # Magnetometer heading (aiding.magnetic_heading).
+        _dcm(s, C)
+        mag = params[P_MAG : P_MAG + 3]
+        me = C[0, 0] * mag[0] + C[0, 1] * mag[1] + C[0, 2] * mag[2]
+        mn = C[1, 0] * mag[0] + C[1, 1] * mag[1] + C[1, 2] * mag[2]
+        mu = C[2, 0] * mag[0] + C[2, 1] * mag[1] + C[2, 2] * mag[2]
+        h2 = me * me + mn * mn
+        total2 = h2 + mu * mu
+        if not math.isfinite(total2) or h2 <= _MIN_HORIZONTAL_FRACTION2 * total2 or total2 == 0.0:
+            status[MAG_HEADING] = UNUSABLE
+        else:
+            d = math.atan2(mn, me) - (0.5 * math.pi - params[P_DECLINATION])
+            two_pi = 2.0 * math.pi
+            y = np.empty(1)
+            y[0] = d - two_pi * math.floor(d / two_pi + 0.5)
+            H = np.zeros((1, n))
+            H[0, 6] = mu * me / h2
+            H[0, 7] = mu * mn / h2
+            H[0, 8] = -1.0
+            R = np.empty((1, 1))
+            R[0, 0] = params[P_MAG_VAR]
+            status[MAG_HEADING] = _update(Pn, x, H, R, y, empty_m, False, gate1, nis, MAG_HEADING)
+            if status[MAG_HEADING] == ACCEPTED:
+                _feed_back(x, s, n)
+    return _report(status, report, Pn)
+
+
+def _report(status: IntArray, report: FloatArray, P: FloatArray) -> FloatArray:
+    """The outcomes into ``report[0:4]``; returns P."""
+    for i in range(4):
+        report[i] = status[i]
+    return P
+
+
+def covariance_series(F: FloatArray, P: FloatArray, Qc: FloatArray, out: FloatArray) -> None:
+    """The (4, 144) coefficients of one epoch (``navigation._covariance_series``) into ``out``."""
+    n = F.shape[0]
+    A12 = np.ascontiguousarray(F[:12, :])
+    B12 = np.empty((12, n))
+    _matmul(A12, F, B12)
+    B12 *= 0.5
+    AP = np.empty((12, n))
+    BP = np.empty((12, n))
+    _matmul(A12, P, AP)
+    _matmul(B12, P, BP)
+    APAt = np.empty((12, 12))
+    BPAt = np.empty((12, 12))
+    BPBt = np.empty((12, 12))
+    _matmul_bt(AP, A12, APAt)
+    _matmul_bt(BP, A12, BPAt)
+    _matmul_bt(BP, B12, BPBt)
+    for i in range(12):
+        for j in range(12):
+            k = 12 * i + j
+            out[0, k] = AP[i, j] + AP[j, i] + Qc[i, j]
+            out[1, k] = BP[i, j] + BP[j, i] + APAt[i, j]
+            out[2, k] = BPAt[i, j] + BPAt[j, i]
+            out[3, k] = BPBt[i, j]
+
+
+# Columns of :func:`outputs`' ``out``: position (3), body velocity (3), body rate (3), pose
+# covariance (36), twist covariance (36).
+OUT_POS, OUT_VEL_BODY, OUT_OMEGA_BODY, OUT_POSE, OUT_TWIST, OUT_SIZE = 0, 3, 6, 9, 45, 81
+
+
+def outputs(
+    samples: FloatArray,
+    sel: IntArray,
+    P: FloatArray,
+    series: FloatArray,
+    epochs: FloatArray,
+    frame: FloatArray,
+    out: FloatArray,
+) -> None:
+    """The outputs of N samples (``Navigator._outputs``) into ``out`` (N, :data:`OUT_SIZE`).
+
+    ``samples`` (N, 14): q, v, lat, lon, h after each sample, its gyro reading (3) and the
+    seconds since its epoch; ``sel`` (N,) its epoch; per epoch ``P`` (K, n, n), ``series``
+    (K, 4, 144) (used where that time is positive), ``epochs`` (K, 7): gyro bias (3), gyro
+    scale (3), sample interval; ``frame`` (15,): white gyro variance (3), the ENU origin in
+    ECEF (3), ``c_ecef_enu`` (9, row-major).
+    """
+    pose_index = (0, 1, 2, 6, 7, 8)
+    gyro_white_var = frame[0:3]
+    origin_ecef = frame[3:6]
+    c_ecef_enu = frame[6:15].reshape((3, 3))
+    rows = samples
+    C = np.empty((3, 3))
+    Po = np.empty((12, 12))
+    J = np.zeros((6, 9))
+    JP = np.empty((6, 9))
+    for r in range(rows.shape[0]):
+        e = sel[r]
+        t = samples[r, 13]
+        pose = out[r, OUT_POSE : OUT_POSE + 36].reshape((6, 6))
+        twist = out[r, OUT_TWIST : OUT_TWIST + 36].reshape((6, 6))
+        for i in range(12):
+            for j in range(12):
+                Po[i, j] = P[e, i, j]
+        if t > 0.0:
+            for i in range(12):
+                for j in range(12):
+                    k = 12 * i + j
+                    g = series[e, 3, k] * t
+                    g += series[e, 2, k]
+                    g *= t
+                    g += series[e, 1, k]
+                    g *= t
+                    g += series[e, 0, k]
+                    g *= t
+                    Po[i, j] += g
+        for i in range(6):
+            for j in range(6):
+                pose[i, j] = Po[pose_index[i], pose_index[j]]
+        _dcm(rows[r], C)
+        ve, vn, vu = rows[r, 4], rows[r, 5], rows[r, 6]
+        lat, lon, h = rows[r, 7], rows[r, 8], rows[r, 9]
+        # Twist error: J = [[C_bn, -C_bn [v x], 0], [0, 0, I]] over (dv, phi, dbg).
+        for i in range(3):
+            c0, c1, c2 = C[0, i], C[1, i], C[2, i]
+            J[i, 0] = c0
+            J[i, 1] = c1
+            J[i, 2] = c2
+            J[i, 3] = -(c1 * vu - c2 * vn)
+            J[i, 4] = -(c2 * ve - c0 * vu)
+            J[i, 5] = -(c0 * vn - c1 * ve)
+            J[3 + i, 6 + i] = 1.0
+        for i in range(6):
+            for j in range(9):
+                acc = 0.0
+                for k in range(9):
+                    acc += J[i, k] * Po[3 + k, 3 + j]
+                JP[i, j] = acc
+        for i in range(6):
+            for j in range(6):
+                acc = 0.0
+                for k in range(9):
+                    acc += JP[i, k] * J[j, k]
+                twist[i, j] = acc
+        for i in range(3):
+            twist[3 + i, 3 + i] += gyro_white_var[i] / epochs[e, 6]
+        for i in range(6):
+            for j in range(i + 1, 6):
+                avg = 0.5 * (twist[i, j] + twist[j, i])
+                twist[i, j] = avg
+                twist[j, i] = avg
+        # Body velocity, body rate relative to ENU (gyro less Earth and transport rate).
+        sl, cl = math.sin(lat), math.cos(lat)
+        w2 = 1.0 - _E2 * sl * sl
+        rn = _A / math.sqrt(w2)
+        rm = rn * (1.0 - _E2) / w2
+        wi0 = -vn / (rm + h)
+        wi1 = _OMEGA_E * cl + ve / (rn + h)
+        wi2 = _OMEGA_E * sl + ve * (sl / cl) / (rn + h)
+        for i in range(3):
+            out[r, OUT_VEL_BODY + i] = C[0, i] * ve + C[1, i] * vn + C[2, i] * vu
+            w_corr = (samples[r, 10 + i] - epochs[e, i]) / (1.0 + epochs[e, 3 + i])
+            out[r, OUT_OMEGA_BODY + i] = w_corr - (C[0, i] * wi0 + C[1, i] * wi1 + C[2, i] * wi2)
+        # ENU position: ECEF difference from the origin rotated into ENU.
+        d0 = (rn + h) * cl * math.cos(lon) - origin_ecef[0]
+        d1 = (rn + h) * cl * math.sin(lon) - origin_ecef[1]
+        d2 = (rn * (1.0 - _E2) + h) * sl - origin_ecef[2]
+        for j in range(3):
+            out[r, OUT_POS + j] = (
+                d0 * c_ecef_enu[0, j] + d1 * c_ecef_enu[1, j] + d2 * c_ecef_enu[2, j]
+            )
+
+
+def glrt_windows(gyro: FloatArray, accel: FloatArray, config: FloatArray, out: FloatArray) -> None:
+    """The GLRT statistic of the windows of ``gyro``, ``accel`` (M, 3) into ``out``.
+
+    ``static_detector.glrt_statistic`` with the same order of operations (window sums
+    added oldest first): the same numbers. ``config``: window length, gyro bias (3), gyro
+    bias tolerance, gravity, gravity tolerance, gyro and accelerometer variances.
+    """
+    w = int(config[0])
+    bias = config[1:4]
+    tol_g, gravity, tol_a, var_g, var_a = config[4], config[5], config[6], config[7], config[8]
+    mg = np.empty(3)
+    ma = np.empty(3)
+    for j in range(gyro.shape[0] - w + 1):
+        for c in range(3):
+            sg = gyro[j, c] - bias[c]
+            sa = accel[j, c]
+            for i in range(1, w):
+                sg += gyro[j + i, c] - bias[c]
+                sa += accel[j + i, c]
+            mg[c] = sg / w
+            ma[c] = sa / w
+        norm_g = math.sqrt(mg[0] * mg[0] + mg[1] * mg[1] + mg[2] * mg[2])
+        norm_a = math.sqrt(ma[0] * ma[0] + ma[1] * ma[1] + ma[2] * ma[2])
+        excess_g = max(norm_g - tol_g, 0.0)
+        excess_a = max(abs(norm_a - gravity) - tol_a, 0.0)
+        dev_g = 0.0
+        dev_a = 0.0
+        for i in range(w):
+            d0 = (gyro[j + i, 0] - bias[0]) - mg[0]
+            d1 = (gyro[j + i, 1] - bias[1]) - mg[1]
+            d2 = (gyro[j + i, 2] - bias[2]) - mg[2]
+            dev_g += d0 * d0 + d1 * d1 + d2 * d2
+            e0 = accel[j + i, 0] - ma[0]
+            e1 = accel[j + i, 1] - ma[1]
+            e2 = accel[j + i, 2] - ma[2]
+            dev_a += e0 * e0 + e1 * e1 + e2 * e2
+        s_gyro = dev_g + w * excess_g * excess_g
+        s_accel = dev_a + w * excess_a * excess_a
+        out[j] = (s_gyro / var_g + s_accel / var_a) / w
+
+
+class Kernels:
+    """The compiled kernels (numba), loaded or compiled on first use."""
+
+    def __init__(self, numba: Any) -> None:
+        def jit(func: Callable[..., Any]) -> Any:
+            try:
+                return numba.njit(cache=True, nogil=True)(func)
+            except RuntimeError:  # no writable cache location: compile every time
+                return numba.njit(nogil=True)(func)
+
+        # The helpers become compiled functions in this module's namespace before the
+        # kernels that call them are compiled (numba resolves globals at compile time).
+        g = globals()
+        for name in (
+            "_dcm",
+            "_matmul",
+            "_matmul_bt",
+            "_predict",
+            "_update",
+            "_feed_back",
+            "_report",
+        ):
+            g[name] = jit(g[name])
+        self.filter_epoch = jit(filter_epoch)
+        self.covariance_series = jit(covariance_series)
+        self.outputs = jit(outputs)
+        self.glrt_windows = jit(glrt_windows)
+
+
+_LOADED: list[Kernels | None] = []
+
+
+def warm_up() -> bool:
+    """Compile the kernels and the strapdown's now (or load them from numba's cache).
+
+    Otherwise each is compiled at its first call: seconds the first time, a few tenths of
+    a second from the cache, which a node would spend inside its first callbacks. Returns
+    False without numba.
+    """
+    kernels = load()
+    mechanize = strapdown.compiled_kernel()
+    if kernels is None or mechanize is None:
+        return False
+    n = 15
+    eye = np.eye(n)
+    s = np.zeros(STATE_SIZE)
+    s[0] = 1.0
+    params = np.zeros(PARAMS_SIZE)
+    params[P_T] = params[P_T_ACC] = 0.01
+    params[P_ZUPT_VAR] = params[P_HOLD_VAR] = params[P_MAG_VAR] = 1.0
+    params[P_GYRO_WHITE_VAR : P_GYRO_WHITE_VAR + 3] = 1.0
+    params[P_GATES : P_GATES + 4] = 100.0
+    params[P_MAG] = 1.0
+    flags = np.array([2, 1, 1, 1, 1, 1], dtype=np.int64)
+    P = kernels.filter_epoch(eye, np.zeros((n, n)), eye, s, params, flags, np.empty(8))
+    series = np.zeros((1, 4, 144))
+    kernels.covariance_series(np.zeros((n, n)), P, eye, series[0])
+    samples = np.zeros((1, 14))
+    samples[0, 0] = 1.0
+    epochs = np.ones((1, 7))
+    kernels.outputs(
+        samples,
+        np.zeros(1, dtype=np.int64),
+        P[None].copy(),
+        series,
+        epochs,
+        np.zeros(15),
+        np.empty((1, OUT_SIZE)),
+    )
+    config = np.array([2.0, 0.0, 0.0, 0.0, 0.0, 9.8, 0.0, 1.0, 1.0])
+    kernels.glrt_windows(np.zeros((2, 3)), np.zeros((2, 3)), config, np.empty(1))
+    state = np.zeros(22)
+    state[0] = 1.0
+    corr = np.array([0.0] * 6 + [1.0] * 6)
+    mechanize(state, np.zeros(7), 0, 0, np.empty(0), 0, False, corr, np.zeros(9))
+    return True
+
+
+def load() -> Kernels | None:
+    """The compiled kernels, or None without numba (or with ``INALIGN_NO_NUMBA=1``)."""
+    if not _LOADED:
+        kernels = None
+        if os.environ.get("INALIGN_NO_NUMBA", "") in ("", "0"):
+            try:
+                numba = importlib.import_module("numba")
+            except ImportError:
+                numba = None
+            if numba is not None:
+                kernels = Kernels(numba)
+        _LOADED.append(kernels)
+    return _LOADED[0]
