@@ -176,6 +176,87 @@ def _gm_driving_psd(sigma: FloatArray, tau: FloatArray) -> FloatArray:
     return out
 
 
+def f_entries(
+    ve: float,
+    vn: float,
+    vu: float,
+    fe: float,
+    fn: float,
+    fu: float,
+    lat_rad: float,
+    h_m: float,
+    gd0: float,
+    gd1: float,
+    gd2: float,
+    ad0: float,
+    ad1: float,
+    ad2: float,
+) -> tuple[float, ...]:
+    """The entries of F at ``_F_ENTRIES``, in order, from the velocity and specific force
+    (ENU), the position and the bias decay rates (``ErrorModel.system_matrix``).
+
+    Scalar code in the subset numba compiles: the compiled filter epoch
+    (:mod:`inalign_core.filter_kernels`) builds F with the same function.
+    """
+    sl, cl = math.sin(lat_rad), math.cos(lat_rad)
+    tl = sl / cl
+    w2 = 1.0 - earth.E2 * sl * sl
+    rn = earth.A / math.sqrt(w2)
+    rm = rn * (1.0 - earth.E2) / w2
+    rmh, rnh = rm + h_m, rn + h_m
+    om = earth.OMEGA_E
+    # w_in = w_ie + w_en, and b = 2 w_ie + w_en (Coriolis plus transport rate).
+    a0, a1, a2 = -vn / rmh, om * cl + ve / rnh, om * sl + ve * tl / rnh
+    b0, b1, b2 = a0, a1 + om * cl, a2 + om * sl
+
+    # The scalar entries below are the products written out (this runs at the filter
+    # rate). Matrices: m_av = d(w_en)/d(dv); m_ie_p, m_en_p = d(w_ie)/d(dpos),
+    # d(w_en)/d(dpos) with dlat = dN / rmh, dh = dU.
+    # m_av = [[0, -1/rmh, 0], [1/rnh, 0, 0], [tan/rnh, 0, 0]]
+    # m_ie_p[:, N] = [0, -om sin/rmh, om cos/rmh]
+    # m_en_p[:, N] = [0, 0, ve sec^2/(rnh rmh)], m_en_p[:, U] = [vn/rmh^2, -ve/rnh^2,
+    #   -ve tan/rnh^2]
+
+    # Attitude: phi' = -[w_in x] phi + m_av dv + (m_ie_p + m_en_p) dpos - C_nb dbg.
+    p_n1 = -om * sl / rmh
+    p_n2 = om * cl / rmh
+    e_n2 = ve / (cl * cl * rnh * rmh)
+    e_u0, e_u1, e_u2 = vn / (rmh * rmh), -ve / (rnh * rnh), -ve * tl / (rnh * rnh)
+    # Velocity: dv' = [f x] phi + ([v x] m_av - [b x]) dv + [v x](2 m_ie_p + m_en_p) dpos
+    #   + dg + C_nb dba.
+    n11, n21 = 2.0 * p_n1, 2.0 * p_n2 + e_n2
+    # Normal gravity gradient: g_U = -g(lat, h), so dg_U = -dg/dlat dlat - dg/dh dh.
+    ks = 1.0 + _K_SOMIGLIANA * sl * sl
+    g0 = earth.GAMMA_E * ks / math.sqrt(w2)
+    dg_dh = g0 * (
+        -2.0 / earth.A * (1.0 + earth.F + _M_GRAV - 2.0 * earth.F * sl * sl)
+        + 6.0 * h_m / earth.A**2
+    )
+    dg0_dlat = g0 * 2.0 * sl * cl * (_K_SOMIGLIANA / ks + 0.5 * earth.E2 / w2)
+    # Position (metres in ENU): dN = rmh dlat, dE = rnh cos(lat) dlon, dU = dh; drn is
+    # d(rn)/d(lat) (the same term in rm cancels in the north row).
+    drn = rn * earth.E2 * sl * cl / w2
+    return (
+        # attitude rows 6..8
+        a2, -a1, -a2, a0, a1, -a0,
+        -1.0 / rmh, 1.0 / rnh, tl / rnh,
+        p_n1, p_n2 + e_n2, e_u0, e_u1, e_u2,
+        # velocity rows 3..5
+        -fu, fn, fu, -fe, -fn, fe,
+        (vn * tl - vu) / rnh, b2, -b1,
+        -ve * tl / rnh - b2, -vu / rmh, b0,
+        ve / rnh + b1, vn / rmh - b0,
+        -vu * n11 + vn * n21, -ve * n21, ve * n11 - dg0_dlat / rmh,
+        -vu * e_u1 + vn * e_u2, vu * e_u0 - ve * e_u2, -vn * e_u0 + ve * e_u1 - dg_dh,
+        # position rows 0..2
+        1.0, 1.0, 1.0,
+        vu / rnh + vn * (drn / rnh - tl) / rmh, ve * (tl - drn / rnh) / rmh, -ve / rnh,
+        vu / rmh, -vn / rmh,
+        # bias dynamics (zero for the random-walk model)
+        gd0, gd1, gd2, ad0, ad1, ad2,
+    )  # fmt: skip
+
+
 class ErrorModel:
     """System matrix F and noise density of the ENU phi-angle INS error model.
 
@@ -242,6 +323,21 @@ class ErrorModel:
         self._gyro_isotropic = bool(np.all(self._gyro_white == self._gyro_white[0]))
         self._accel_isotropic = bool(np.all(self._accel_white == self._accel_white[0]))
 
+    @property
+    def noise_parts(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """What :meth:`noise_density` and :meth:`system_matrix` are built from (read-only):
+        the attitude-free part of Qc (n, n), the gyro and accelerometer white-noise PSDs (3,)
+        each, and the bias decay rates (6,: gyro, accelerometer; zero for random walk)."""
+        parts = (
+            self._qc_const.copy(),
+            np.array(self._gyro_white, dtype=np.float64),
+            np.array(self._accel_white, dtype=np.float64),
+            np.concatenate([self._gyro_decay, self._accel_decay]).astype(np.float64),
+        )
+        for part in parts:
+            part.flags.writeable = False
+        return parts
+
     def system_matrix(
         self,
         C_enu_flu: FloatArray,
@@ -277,67 +373,24 @@ class ErrorModel:
         else:
             F = out
             F.fill(0.0)
-        ve, vn, vu = float(v_enu_m_s[0]), float(v_enu_m_s[1]), float(v_enu_m_s[2])
-        fe, fn, fu = float(f_enu_m_s2[0]), float(f_enu_m_s2[1]), float(f_enu_m_s2[2])
-        sl, cl = math.sin(lat_rad), math.cos(lat_rad)
-        tl = sl / cl
-        w2 = 1.0 - earth.E2 * sl * sl
-        rn = earth.A / math.sqrt(w2)
-        rm = rn * (1.0 - earth.E2) / w2
-        rmh, rnh = rm + h_m, rn + h_m
-        om = earth.OMEGA_E
-        # w_in = w_ie + w_en, and b = 2 w_ie + w_en (Coriolis plus transport rate).
-        a0, a1, a2 = -vn / rmh, om * cl + ve / rnh, om * sl + ve * tl / rnh
-        b0, b1, b2 = a0, a1 + om * cl, a2 + om * sl
-
-        # The scalar entries below are the products written out (this runs at the filter
-        # rate). Matrices: m_av = d(w_en)/d(dv); m_ie_p, m_en_p = d(w_ie)/d(dpos),
-        # d(w_en)/d(dpos) with dlat = dN / rmh, dh = dU.
-        # m_av = [[0, -1/rmh, 0], [1/rnh, 0, 0], [tan/rnh, 0, 0]]
-        # m_ie_p[:, N] = [0, -om sin/rmh, om cos/rmh]
-        # m_en_p[:, N] = [0, 0, ve sec^2/(rnh rmh)], m_en_p[:, U] = [vn/rmh^2, -ve/rnh^2,
-        #   -ve tan/rnh^2]
-
-        # Attitude: phi' = -[w_in x] phi + m_av dv + (m_ie_p + m_en_p) dpos - C_nb dbg.
-        p_n1 = -om * sl / rmh
-        p_n2 = om * cl / rmh
-        e_n2 = ve / (cl * cl * rnh * rmh)
-        e_u0, e_u1, e_u2 = vn / (rmh * rmh), -ve / (rnh * rnh), -ve * tl / (rnh * rnh)
-        # Velocity: dv' = [f x] phi + ([v x] m_av - [b x]) dv + [v x](2 m_ie_p + m_en_p) dpos
-        #   + dg + C_nb dba.
-        n11, n21 = 2.0 * p_n1, 2.0 * p_n2 + e_n2
-        # Normal gravity gradient: g_U = -g(lat, h), so dg_U = -dg/dlat dlat - dg/dh dh.
-        ks = 1.0 + _K_SOMIGLIANA * sl * sl
-        g0 = earth.GAMMA_E * ks / math.sqrt(w2)
-        dg_dh = g0 * (
-            -2.0 / earth.A * (1.0 + earth.F + _M_GRAV - 2.0 * earth.F * sl * sl)
-            + 6.0 * h_m / earth.A**2
-        )
-        dg0_dlat = g0 * 2.0 * sl * cl * (_K_SOMIGLIANA / ks + 0.5 * earth.E2 / w2)
-        # Position (metres in ENU): dN = rmh dlat, dE = rnh cos(lat) dlon, dU = dh; drn is
-        # d(rn)/d(lat) (the same term in rm cancels in the north row).
-        drn = rn * earth.E2 * sl * cl / w2
         gd, ad = self._gyro_decay, self._accel_decay
-        # The entries in the order of _F_INDEX (one assignment: this runs at the filter rate).
-        F.flat[self._f_index] = [
-            # attitude rows 6..8
-            a2, -a1, -a2, a0, a1, -a0,
-            -1.0 / rmh, 1.0 / rnh, tl / rnh,
-            p_n1, p_n2 + e_n2, e_u0, e_u1, e_u2,
-            # velocity rows 3..5
-            -fu, fn, fu, -fe, -fn, fe,
-            (vn * tl - vu) / rnh, b2, -b1,
-            -ve * tl / rnh - b2, -vu / rmh, b0,
-            ve / rnh + b1, vn / rmh - b0,
-            -vu * n11 + vn * n21, -ve * n21, ve * n11 - dg0_dlat / rmh,
-            -vu * e_u1 + vn * e_u2, vu * e_u0 - ve * e_u2, -vn * e_u0 + ve * e_u1 - dg_dh,
-            # position rows 0..2
-            1.0, 1.0, 1.0,
-            vu / rnh + vn * (drn / rnh - tl) / rmh, ve * (tl - drn / rnh) / rmh, -ve / rnh,
-            vu / rmh, -vn / rmh,
-            # bias dynamics (zero for the random-walk model)
-            gd[0], gd[1], gd[2], ad[0], ad[1], ad[2],
-        ]  # fmt: skip
+        # The entries in the order of _F_ENTRIES (one assignment: this runs at the filter rate).
+        F.flat[self._f_index] = f_entries(
+            float(v_enu_m_s[0]),
+            float(v_enu_m_s[1]),
+            float(v_enu_m_s[2]),
+            float(f_enu_m_s2[0]),
+            float(f_enu_m_s2[1]),
+            float(f_enu_m_s2[2]),
+            lat_rad,
+            h_m,
+            float(gd[0]),
+            float(gd[1]),
+            float(gd[2]),
+            float(ad[0]),
+            float(ad[1]),
+            float(ad[2]),
+        )
         F[ATT, GYRO_BIAS] = -C_enu_flu
         F[VEL, ACCEL_BIAS] = C_enu_flu
 

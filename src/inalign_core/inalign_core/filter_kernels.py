@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from inalign_core import earth, strapdown
+from inalign_core import error_model as em
 from inalign_core.types import FloatArray
 
 IntArray = npt.NDArray[np.int64]
@@ -44,6 +45,8 @@ _A = earth.A
 _E2 = earth.E2
 _OMEGA_E = earth.OMEGA_E
 _MIN_HORIZONTAL_FRACTION2 = 0.05**2  # as aiding._MIN_HORIZONTAL_FRACTION
+# The error model's F entries (compiled with the kernels, see Kernels).
+em_f_entries = em.f_entries
 
 
 def _dcm(s: FloatArray, C: FloatArray) -> None:
@@ -276,44 +279,144 @@ def _feed_back(x: FloatArray, s: FloatArray, n: int) -> None:
 
 
 # Layout of :func:`filter_epoch`'s ``params`` (few arguments: numba's call overhead grows
-# with their number, about 0.7 us each).
-P_T, P_T_ACC, P_ZARU_FLOOR_VAR, P_ZUPT_VAR, P_HOLD_VAR, P_DECLINATION, P_MAG_VAR = range(7)
-P_W_B_RAW, P_GYRO_WHITE_VAR, P_HOLD_LLA, P_MAG, P_GATES, P_C_MEAN = 7, 10, 13, 16, 19, 23
-PARAMS_SIZE = 32
-# ``flags``: series order, then 1 to apply ZARU, its cross-covariance, ZUPT, position hold,
+# with their number, about 0.7 us each). Per epoch: the step, the accumulated interval
+# and its sums (ENU specific force times dt, raw angle and velocity increments), gravity
+# (at rest), the last specific force (ENU; for an interval without samples), the magnetic
+# field; per Navigator: the rest.
+P_T, P_T_ACC, P_GRAVITY, P_ZARU_FLOOR_VAR, P_ZUPT_VAR, P_HOLD_VAR, P_DECLINATION = range(7)
+P_MAG_VAR, P_ACC, P_SF_ENU, P_GYRO_WHITE_VAR, P_ACCEL_WHITE_VAR = 7, 8, 17, 20, 23
+P_DECAY, P_HOLD_LLA, P_MAG, P_GATES = 26, 32, 35, 38
+PARAMS_SIZE = 42
+# ``flags``: 1 at rest, 1 with scale-factor states, 1 for isotropic gyro and accelerometer
+# white noise, then 1 to apply ZARU, its cross-covariance, ZUPT, position hold,
 # magnetometer heading.
-F_ORDER, F_ZARU, F_ZARU_CROSS, F_ZUPT, F_HOLD, F_MAG = range(6)
+F_STATIC, F_SCALE, F_GYRO_ISOTROPIC, F_ACCEL_ISOTROPIC = range(4)
+F_ZARU, F_ZARU_CROSS, F_ZUPT, F_HOLD, F_MAG = range(4, 9)
+FLAGS_SIZE = 9
+# Row and column of each entry of error_model.f_entries.
+_F_ROWS = np.array([r for r, _ in em._F_ENTRIES], dtype=np.int64)
+_F_COLS = np.array([c for _, c in em._F_ENTRIES], dtype=np.int64)
+
+
+def _system(
+    s: FloatArray, C_prev: FloatArray, qc_const: FloatArray, params: FloatArray, flags: IntArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """F, Qc, the mean attitude and the mean raw rate of an epoch; ``C_prev`` becomes the
+    attitude now (``Navigator._filter_epoch`` up to the prediction)."""
+    n = qc_const.shape[0]
+    T_acc = params[P_T_ACC]
+    acc = params[P_ACC : P_ACC + 9]
+    C_now = np.empty((3, 3))
+    _dcm(s, C_now)
+    C_mean = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C_mean[i, j] = (C_now[i, j] + C_prev[i, j]) * 0.5
+    f_n = np.empty(3)
+    w_b_raw = np.zeros(3)
+    f_b_raw = np.empty(3)
+    if T_acc > 0.0:
+        inv = 1.0 / T_acc
+        for i in range(3):
+            w_b_raw[i] = acc[3 + i] * inv
+            f_b_raw[i] = acc[6 + i] * inv
+    else:
+        sf = params[P_SF_ENU : P_SF_ENU + 3]
+        for i in range(3):
+            f_b_raw[i] = C_now[0, i] * sf[0] + C_now[1, i] * sf[1] + C_now[2, i] * sf[2]
+    if flags[F_STATIC]:
+        # Known specific force and rate at rest (the module docstring of navigation).
+        f_n[0] = 0.0
+        f_n[1] = 0.0
+        f_n[2] = params[P_GRAVITY]
+    elif T_acc > 0.0:
+        for i in range(3):
+            f_n[i] = acc[i] * (1.0 / T_acc)
+    else:
+        for i in range(3):
+            f_n[i] = params[P_SF_ENU + i]
+    d = params[P_DECAY : P_DECAY + 6]
+    vals = em_f_entries(
+        s[4], s[5], s[6], f_n[0], f_n[1], f_n[2], s[7], s[9], d[0], d[1], d[2], d[3], d[4], d[5]
+    )
+    F = np.zeros((n, n))
+    for i in range(_F_ROWS.shape[0]):
+        F[_F_ROWS[i], _F_COLS[i]] = vals[i]
+    for i in range(3):
+        for j in range(3):
+            F[6 + i, 9 + j] = -C_mean[i, j]
+            F[3 + i, 12 + j] = C_mean[i, j]
+    if flags[F_SCALE]:
+        w_b = np.empty(3)
+        f_b = np.empty(3)
+        if flags[F_STATIC]:
+            lat = s[7]
+            wi1, wi2 = _OMEGA_E * math.cos(lat), _OMEGA_E * math.sin(lat)
+            for j in range(3):
+                w_b[j] = C_mean[0, j] * 0.0 + C_mean[1, j] * wi1 + C_mean[2, j] * wi2
+                f_b[j] = C_mean[0, j] * f_n[0] + C_mean[1, j] * f_n[1] + C_mean[2, j] * f_n[2]
+        else:
+            for j in range(3):
+                w_b[j] = (w_b_raw[j] - s[10 + j]) / (1.0 + s[16 + j])
+                f_b[j] = (f_b_raw[j] - s[13 + j]) / (1.0 + s[19 + j])
+        for i in range(3):
+            for j in range(3):
+                F[6 + i, 15 + j] = -C_mean[i, j] * w_b[j]
+                F[3 + i, 18 + j] = C_mean[i, j] * f_b[j]
+    Qc = qc_const.copy()
+    gw = params[P_GYRO_WHITE_VAR : P_GYRO_WHITE_VAR + 3]
+    aw = params[P_ACCEL_WHITE_VAR : P_ACCEL_WHITE_VAR + 3]
+    for i in range(3):
+        for j in range(3):
+            if flags[F_GYRO_ISOTROPIC]:
+                Qc[6 + i, 6 + j] = gw[0] if i == j else 0.0
+            else:
+                q = 0.0
+                for k in range(3):
+                    q += C_mean[i, k] * gw[k] * C_mean[j, k]
+                Qc[6 + i, 6 + j] = q
+            if flags[F_ACCEL_ISOTROPIC]:
+                Qc[3 + i, 3 + j] = aw[0] if i == j else 0.0
+            else:
+                q = 0.0
+                for k in range(3):
+                    q += C_mean[i, k] * aw[k] * C_mean[j, k]
+                Qc[3 + i, 3 + j] = q
+    C_prev[:, :] = C_now
+    return F, Qc, C_mean, w_b_raw
 
 
 def filter_epoch(
     P: FloatArray,
-    F: FloatArray,
-    Qc: FloatArray,
+    qc_const: FloatArray,
     s: FloatArray,
+    C_prev: FloatArray,
     params: FloatArray,
     flags: IntArray,
     report: FloatArray,
-) -> FloatArray:
-    """One filter epoch: prediction over ``T`` seconds, then the aiding; returns the new P.
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """One filter epoch: the system matrix, the prediction, then the aiding.
 
-    ``P`` is not modified (the outputs keep references to earlier covariances); the state
-    ``s`` (:data:`STATE_SIZE` floats) is corrected in place after every accepted update.
-    ``params`` (:data:`PARAMS_SIZE`) and ``flags`` as laid out above; ``params[P_GATES +
-    m]`` is the gate of an m-dimensional measurement. ``report[i]`` gets the outcome of
-    measurement i (:data:`ZARU` ... :data:`MAG_HEADING`), ``report[4 + i]`` its NIS; after
-    a NOT_FINITE or NOT_POSITIVE_DEFINITE outcome the epoch stops there.
+    Returns the new P and the epoch's F and Qc. ``P`` is not modified (the outputs keep
+    references to earlier covariances); the state ``s`` (:data:`STATE_SIZE` floats) is
+    corrected in place after every accepted update, and ``C_prev`` (3, 3) becomes the
+    attitude at the epoch (after the updates). ``qc_const`` (n, n) is the attitude-free
+    part of the noise density; ``params`` (:data:`PARAMS_SIZE`) and ``flags``
+    (:data:`FLAGS_SIZE`) as laid out above, ``params[P_GATES + m]`` the gate of an
+    m-dimensional measurement. ``report[i]`` gets the outcome of measurement i
+    (:data:`ZARU` ... :data:`MAG_HEADING`), ``report[4 + i]`` its NIS; after a NOT_FINITE
+    or NOT_POSITIVE_DEFINITE outcome the epoch stops there.
     """
     n = P.shape[0]
     T = params[P_T]
     T_acc = params[P_T_ACC]
-    Pn = _predict(P, F, Qc, T, flags[F_ORDER])
+    F, Qc, C_mean, w_b_raw = _system(s, C_prev, qc_const, params, flags)
+    Pn = _predict(P, F, Qc, T, 2 if T <= 0.05 else 3)
     x = np.zeros(n)
     status = np.zeros(4, dtype=np.int64)
     nis = report[4:8]
     nis[:] = math.nan
     C = np.empty((3, 3))
-    C_mean = params[P_C_MEAN : P_C_MEAN + 9].reshape((3, 3))
-    w_b_raw = params[P_W_B_RAW : P_W_B_RAW + 3]
     gyro_white_var = params[P_GYRO_WHITE_VAR : P_GYRO_WHITE_VAR + 3]
     gate1, gate3 = params[P_GATES + 1], params[P_GATES + 3]
     empty_m = np.zeros((n, 3))
@@ -357,7 +460,7 @@ def filter_epoch(
         if status[ZARU] == ACCEPTED:
             _feed_back(x, s, n)
         elif status[ZARU] != REJECTED:
-            return _report(status, report, Pn)
+            return _report(status, report, Pn, F, Qc, s, C_prev)
     if flags[F_ZUPT]:
         H = np.zeros((3, n))
         R = np.zeros((3, 3))
@@ -370,7 +473,7 @@ def filter_epoch(
         if status[ZUPT] == ACCEPTED:
             _feed_back(x, s, n)
         elif status[ZUPT] != REJECTED:
-            return _report(status, report, Pn)
+            return _report(status, report, Pn, F, Qc, s, C_prev)
     if flags[F_HOLD]:
         # Position hold: ENU metres from the held point, to first order (_local_offset).
         lat = s[7]
@@ -392,7 +495,7 @@ def filter_epoch(
         if status[POSITION_HOLD] == ACCEPTED:
             _feed_back(x, s, n)
         elif status[POSITION_HOLD] != REJECTED:
-            return _report(status, report, Pn)
+            return _report(status, report, Pn, F, Qc, s, C_prev)
     if flags[F_MAG]:
         # Magnetometer heading (aiding.magnetic_heading).
         _dcm(s, C)
@@ -418,14 +521,25 @@ def filter_epoch(
             status[MAG_HEADING] = _update(Pn, x, H, R, y, empty_m, False, gate1, nis, MAG_HEADING)
             if status[MAG_HEADING] == ACCEPTED:
                 _feed_back(x, s, n)
-    return _report(status, report, Pn)
+    return _report(status, report, Pn, F, Qc, s, C_prev)
 
 
-def _report(status: IntArray, report: FloatArray, P: FloatArray) -> FloatArray:
-    """The outcomes into ``report[0:4]``; returns P."""
+def _report(
+    status: IntArray,
+    report: FloatArray,
+    P: FloatArray,
+    F: FloatArray,
+    Qc: FloatArray,
+    s: FloatArray,
+    C_prev: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The outcomes into ``report[0:4]`` and, after an accepted update, the corrected
+    attitude into ``C_prev``; returns (P, F, Qc)."""
     for i in range(4):
         report[i] = status[i]
-    return P
+        if status[i] == ACCEPTED:
+            _dcm(s, C_prev)
+    return P, F, Qc
 
 
 def covariance_series(F: FloatArray, P: FloatArray, Qc: FloatArray, out: FloatArray) -> None:
@@ -616,7 +730,9 @@ class Kernels:
         # The helpers become compiled functions in this module's namespace before the
         # kernels that call them are compiled (numba resolves globals at compile time).
         g = globals()
+        g["em_f_entries"] = jit(em.f_entries)
         for name in (
+            "_system",
             "_dcm",
             "_matmul",
             "_matmul_bt",
@@ -652,12 +768,14 @@ def warm_up() -> bool:
     s[0] = 1.0
     params = np.zeros(PARAMS_SIZE)
     params[P_T] = params[P_T_ACC] = 0.01
+    params[P_GRAVITY] = 9.8
     params[P_ZUPT_VAR] = params[P_HOLD_VAR] = params[P_MAG_VAR] = 1.0
     params[P_GYRO_WHITE_VAR : P_GYRO_WHITE_VAR + 3] = 1.0
     params[P_GATES : P_GATES + 4] = 100.0
     params[P_MAG] = 1.0
-    flags = np.array([2, 1, 1, 1, 1, 1], dtype=np.int64)
-    P = kernels.filter_epoch(eye, np.zeros((n, n)), eye, s, params, flags, np.empty(8))
+    flags = np.ones(FLAGS_SIZE, dtype=np.int64)
+    flags[F_SCALE] = 0
+    P, _, _ = kernels.filter_epoch(eye, 0.0 * eye, s, np.eye(3), params, flags, np.empty(8))
     series = np.zeros((1, 4, 144))
     kernels.covariance_series(np.zeros((n, n)), P, eye, series[0])
     samples = np.zeros((1, 14))

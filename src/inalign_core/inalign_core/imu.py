@@ -194,11 +194,20 @@ def _matrix3(value: object, where: str) -> FloatArray:
     return arr
 
 
-def _apply(matrix: FloatArray, bias: FloatArray, raw: npt.ArrayLike, what: str) -> FloatArray:
+def _apply(
+    matrix: FloatArray, bias: FloatArray, raw: npt.ArrayLike, what: str, identity: bool
+) -> FloatArray:
     arr = np.asarray(raw, dtype=np.float64)
     if arr.ndim == 0 or arr.shape[-1] != 3:
         raise CalibrationError(f"{what} readings must have shape (..., 3), got {arr.shape}")
+    if identity:
+        # No correction: the readings as they are (a copy, as the product would be).
+        return arr.copy()
     return np.asarray((arr - bias) @ matrix.T, dtype=np.float64)
+
+
+def _is_identity(matrix: FloatArray, bias: FloatArray) -> bool:
+    return bool(np.array_equal(matrix, np.eye(3)) and not bias.any())
 
 
 def _zeros3() -> FloatArray:
@@ -235,12 +244,26 @@ class Calibration:
     accel_matrix: FloatArray = field(default_factory=_eye3)
     mag_hard_iron_t: FloatArray = field(default_factory=_zeros3)
     mag_soft_iron: FloatArray = field(default_factory=_eye3)
+    # Per sensor (gyro, accel, mag): no correction at all (set from the fields above).
+    _identity: tuple[bool, bool, bool] = field(
+        init=False, repr=False, default=(False, False, False)
+    )
 
     def __post_init__(self) -> None:
         for name in ("gyro_bias_rad_s", "accel_bias_m_s2", "mag_hard_iron_t"):
             object.__setattr__(self, name, _vector3(getattr(self, name), name))
         for name in ("gyro_matrix", "accel_matrix", "mag_soft_iron"):
             object.__setattr__(self, name, _matrix3(getattr(self, name), name))
+        # Which sensors are left as they are (the default): their readings are not multiplied.
+        object.__setattr__(
+            self,
+            "_identity",
+            (
+                _is_identity(self.gyro_matrix, self.gyro_bias_rad_s),
+                _is_identity(self.accel_matrix, self.accel_bias_m_s2),
+                _is_identity(self.mag_soft_iron, self.mag_hard_iron_t),
+            ),
+        )
 
     @classmethod
     def from_dict(cls, data: object, source: str = "calibration") -> Calibration:
@@ -307,15 +330,19 @@ class Calibration:
 
     def apply_gyro(self, gyro_raw_rad_s: npt.ArrayLike) -> FloatArray:
         """Corrected angular rate ``matrix @ (raw - bias)``; shape (..., 3), rad/s."""
-        return _apply(self.gyro_matrix, self.gyro_bias_rad_s, gyro_raw_rad_s, "gyro")
+        return _apply(
+            self.gyro_matrix, self.gyro_bias_rad_s, gyro_raw_rad_s, "gyro", self._identity[0]
+        )
 
     def apply_accel(self, accel_raw_m_s2: npt.ArrayLike) -> FloatArray:
         """Corrected specific force ``matrix @ (raw - bias)``; shape (..., 3), m/s²."""
-        return _apply(self.accel_matrix, self.accel_bias_m_s2, accel_raw_m_s2, "accel")
+        return _apply(
+            self.accel_matrix, self.accel_bias_m_s2, accel_raw_m_s2, "accel", self._identity[1]
+        )
 
     def apply_mag(self, mag_raw_t: npt.ArrayLike) -> FloatArray:
         """Corrected magnetic field ``soft_iron @ (raw - hard_iron)``; shape (..., 3), tesla."""
-        return _apply(self.mag_soft_iron, self.mag_hard_iron_t, mag_raw_t, "mag")
+        return _apply(self.mag_soft_iron, self.mag_hard_iron_t, mag_raw_t, "mag", self._identity[2])
 
 
 # --- noise model ----------------------------------------------------------------------------

@@ -421,10 +421,18 @@ class Navigator:
         params[fk.P_HOLD_VAR] = cfg.position_hold_sigma_m**2
         params[fk.P_DECLINATION] = cfg.declination_rad
         params[fk.P_MAG_VAR] = cfg.mag_sigma_rad**2
+        qc_const, gyro_psd, accel_psd, decay = self.model.noise_parts
         params[fk.P_GYRO_WHITE_VAR : fk.P_GYRO_WHITE_VAR + 3] = self._gyro_white_var
+        params[fk.P_ACCEL_WHITE_VAR : fk.P_ACCEL_WHITE_VAR + 3] = accel_psd
+        params[fk.P_DECAY : fk.P_DECAY + 6] = decay
         params[fk.P_GATES + 1] = self.ekf.gate_threshold(1)
         params[fk.P_GATES + 3] = self.ekf.gate_threshold(3)
         self._kernel_params = params
+        self._kernel_qc = qc_const
+        self._kernel_flags = [0] * fk.FLAGS_SIZE
+        self._kernel_flags[fk.F_SCALE] = int(cfg.scale_factors)
+        self._kernel_flags[fk.F_GYRO_ISOTROPIC] = int(np.all(gyro_psd == gyro_psd[0]))
+        self._kernel_flags[fk.F_ACCEL_ISOTROPIC] = int(np.all(accel_psd == accel_psd[0]))
         self._kernel_frame = np.concatenate(
             [self._gyro_white_var, self._enu.origin_ecef, self._enu.c_ecef_enu.ravel()]
         )
@@ -689,6 +697,9 @@ class Navigator:
         self, T: float, *, static: bool, mag: list[float] | None, stamp: float
     ) -> None:
         """Propagate the covariance over ``T`` seconds, then apply the aiding and feed back."""
+        if self._kernels is not None and T <= 1.0 and not self.ekf.x.any():
+            self._compiled_epoch(self._kernels, T, static, mag, stamp)
+            return
         cfg = self.config
         sd = self._strapdown
         row = sd.state_row()
@@ -729,18 +740,13 @@ class Navigator:
             f_b = (f_b_raw - np.array(self._ba)) / (1.0 + np.array(self._sa))
         F = self.model.system_matrix(C_mean, f_n, v, lat, h, omega_ib_flu_rad_s=w_b, f_flu_m_s2=f_b)
         Qc = self.model.noise_density(C_mean)
-        kernels = self._kernels if T <= 1.0 and not self.ekf.x.any() else None
-        if kernels is not None:
-            pass  # the prediction is part of the compiled epoch below
-        elif T <= 0.05:
+        if T <= 0.05:
             Phi, Qd = em.discretize(F, Qc, T, order=2)
-            self.ekf.predict(Phi, Qd)
         elif T <= 1.0:
             Phi, Qd = em.discretize(F, Qc, T, order=3)
-            self.ekf.predict(Phi, Qd)
         else:
             Phi, Qd = em.van_loan(F, Qc, T)
-            self.ekf.predict(Phi, Qd)
+        self.ekf.predict(Phi, Qd)
         self.stats.filter_steps += 1
         self._C_prev_epoch = C_now
         self._acc_dt = 0.0
@@ -753,12 +759,6 @@ class Navigator:
         if use_mag:
             self._last_mag_stamp = stamp
             self._pending_mag = None
-        if kernels is not None:
-            self._compiled_epoch(
-                kernels, T, F, Qc, static, mag if use_mag else None, row, C_mean, w_b_raw, T_acc
-            )
-            self._epoch_record = self._record(stamp, F, Qc)
-            return
         if not (static or use_mag):
             self._epoch_record = self._record(stamp, F, Qc)
             return
@@ -840,63 +840,80 @@ class Navigator:
         self,
         kernels: filter_kernels.Kernels,
         T: float,
-        F: FloatArray,
-        Qc: FloatArray,
         static: bool,
         mag: list[float] | None,
-        row: list[float],
-        C_mean: FloatArray,
-        w_b_raw: FloatArray,
-        T_acc: float,
+        stamp: float,
     ) -> None:
-        """The prediction and aiding of :meth:`_filter_epoch` in one compiled call."""
+        """:meth:`_filter_epoch` (system matrix, prediction, aiding) in one compiled call."""
         cfg = self.config
         fk = filter_kernels
-        flags = [2 if T <= 0.05 else 3, 0, 0, 0, 0, int(mag is not None)]
+        sd = self._strapdown
+        row = sd.state_row()
+        lat, lon, h = row[7], row[8], row[9]
+        T_acc = self._acc_dt
+        params = self._kernel_params
+        params[fk.P_T] = T
+        params[fk.P_T_ACC] = T_acc
+        params[fk.P_ACC : fk.P_ACC + 9] = self._acc
+        if static:
+            params[fk.P_GRAVITY] = self._gravity(lat, h)
+        elif not T_acc > 0.0:
+            params[fk.P_SF_ENU : fk.P_SF_ENU + 3] = sd.specific_force_enu
+        self.stats.filter_steps += 1
+        self._acc_dt = 0.0
+        self._acc[:] = [0.0] * 9
+        if static and not self._was_static:
+            self._hold_lla = (lat, lon, h)
+        self._was_static = static
+        flags = self._kernel_flags.copy()
+        flags[fk.F_STATIC] = int(static)
+        if mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9:
+            self._last_mag_stamp = stamp
+            self._pending_mag = None
+            flags[fk.F_MAG] = 1
+            params[fk.P_MAG : fk.P_MAG + 3] = mag
         if static:
             if cfg.zaru_when_static and T_acc > 0.0:
                 flags[fk.F_ZARU] = 1
                 flags[fk.F_ZARU_CROSS] = int(T_acc == T)
             flags[fk.F_ZUPT] = int(cfg.zupt_when_static)
-            flags[fk.F_HOLD] = int(cfg.position_hold_when_static and self._hold_lla is not None)
-        params = self._kernel_params
-        params[fk.P_T] = T
-        params[fk.P_T_ACC] = T_acc
-        params[fk.P_W_B_RAW : fk.P_W_B_RAW + 3] = w_b_raw
-        if self._hold_lla is not None:
-            params[fk.P_HOLD_LLA : fk.P_HOLD_LLA + 3] = self._hold_lla
-        if mag is not None:
-            params[fk.P_MAG : fk.P_MAG + 3] = mag
-        params[fk.P_C_MEAN : fk.P_C_MEAN + 9] = C_mean.ravel()
+            if cfg.position_hold_when_static and self._hold_lla is not None:
+                flags[fk.F_HOLD] = 1
+                params[fk.P_HOLD_LLA : fk.P_HOLD_LLA + 3] = self._hold_lla
         s = np.array([*row, *self._bg, *self._ba, *self._sg, *self._sa])
         report = np.empty(8)
-        P = kernels.filter_epoch(
-            self.ekf.P, F, Qc, s, params, np.array(flags, dtype=np.int64), report
+        P, F, Qc = kernels.filter_epoch(
+            self.ekf.P,
+            self._kernel_qc,
+            s,
+            self._C_prev_epoch,
+            params,
+            np.array(flags, dtype=np.int64),
+            report,
         )
         outcomes = []
         for name, outcome in zip(fk.MEASUREMENT_NAMES, report[0:4].tolist(), strict=True):
-            if outcome == filter_kernels.UNUSABLE:
+            if outcome == fk.UNUSABLE:
                 self.stats.mag_unusable += 1
-            elif outcome in (filter_kernels.ACCEPTED, filter_kernels.REJECTED):
-                outcomes.append((name, outcome == filter_kernels.ACCEPTED))
-            elif outcome != filter_kernels.SKIPPED:
+            elif outcome in (fk.ACCEPTED, fk.REJECTED):
+                outcomes.append((name, outcome == fk.ACCEPTED))
+            elif outcome != fk.SKIPPED:
                 self.ekf.adopt(P, outcomes)
                 problem = (
                     "innovation is not finite"
-                    if outcome == filter_kernels.NOT_FINITE
+                    if outcome == fk.NOT_FINITE
                     else "innovation covariance is not positive definite"
                 )
                 raise ekf.EkfError(f"measurement {name!r}: {problem}")
         self.ekf.adopt(P, outcomes)
         if any(accepted for _, accepted in outcomes):
-            sd = self._strapdown
             sd.set_filter_state(s[0:4], s[4:7], float(s[7]), float(s[8]), float(s[9]))
             self._bg = s[10:13].tolist()
             self._ba = s[13:16].tolist()
             if cfg.scale_factors:
                 self._sg = s[16:19].tolist()
                 self._sa = s[19:22].tolist()
-            self._C_prev_epoch = _dcm(s[0:4])
+        self._epoch_record = self._record(stamp, F, Qc)
 
     def _gravity(self, lat: float, h: float) -> float:
         """Normal gravity, recomputed only when the position has moved (about 1e-9 relative)."""

@@ -146,22 +146,28 @@ class NavigationSession:
         m: FloatArray | None = None
         if mag_t is not None:
             m = np.asarray(mag_t, dtype=np.float64).reshape(n, 3).copy()
-            ok = np.all(np.isfinite(m), axis=1)
-            if np.any(ok):
+            ok = np.isfinite(m).all(axis=1)
+            if ok.all():
+                m = self.calibration.apply_mag(m)
+            elif ok.any():
                 m[ok] = self.calibration.apply_mag(m[ok])
         static = None
         if self._detector is not None:
             # The detector only takes clean, increasing samples; others get no aiding.
-            fine = np.isfinite(t) & np.all(np.isfinite(w), axis=1) & np.all(np.isfinite(f), axis=1)
-            increasing = np.zeros(n, dtype=bool)
+            fine = (
+                np.isfinite(t) & np.isfinite(w).all(axis=1) & np.isfinite(f).all(axis=1)
+            ).tolist()
+            increasing: list[int] = []
             last = self._last_stamp
-            for k in np.flatnonzero(fine).tolist():
-                if t[k] > last:
-                    increasing[k] = True
-                    last = float(t[k])
+            for k, (clean, stamp) in enumerate(zip(fine, t.tolist(), strict=True)):
+                if clean and stamp > last:
+                    increasing.append(k)
+                    last = stamp
             self._last_stamp = last
             static = np.zeros(n, dtype=bool)
-            if np.any(increasing):
+            if len(increasing) == n:
+                _, static = self._detector.update(w, f)
+            elif increasing:
                 _, window_static = self._detector.update(w[increasing], f[increasing])
                 static[increasing] = window_static
             self.static_samples += int(np.count_nonzero(static))

@@ -99,6 +99,18 @@ def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.N
     return out
 
 
+def encode_one(lay: Layout, stamp_s: float, values: FloatArray) -> bytes:
+    """One message as :func:`encode` serialises it (the same bytes), for a live node.
+
+    ``values`` (lay.doubles,) float64; packing one message this way costs a tenth of the
+    array version's calls.
+    """
+    sec, nsec = divmod(round(stamp_s * 1e9), 1_000_000_000)
+    return b"".join(
+        (_ENCAPSULATION_LE, _STAMP.pack(sec, nsec), lay.prefix, values.astype("<f8").tobytes())
+    )
+
+
 def decode(
     msgtype: str, raws: Sequence[bytes | memoryview]
 ) -> tuple[FloatArray, FloatArray, str] | None:

@@ -33,7 +33,6 @@ from inalign_core.rotation import (
 )
 from inalign_core.types import FloatArray
 
-_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 IMU_DOUBLES = 37
 POSE_COV_DOUBLES = 43
 ODOMETRY_DOUBLES = 85
@@ -132,7 +131,7 @@ def odometry_rows(out: NavOutput, q_base_imu: FloatArray) -> FloatArray:
     rows = np.empty((n, ODOMETRY_DOUBLES))
     rows[:, 0:3] = out.pos_enu_m
     rows[:, 7:43] = out.pose_cov.reshape(n, 36)
-    if np.array_equal(q_base_imu, _IDENTITY):
+    if q_base_imu.tolist() == [1.0, 0.0, 0.0, 0.0]:
         # imu_link is base_link (the default): the rotations below would change nothing.
         rows[:, 3:7] = quat_to_xyzw(out.q_enu_flu)
         rows[:, 43:46] = out.vel_body_m_s
@@ -161,7 +160,7 @@ def imu_data_rows(out: NavOutput, accel_m_s2: FloatArray, accel_var: float) -> F
     rows[:, 13:16] = out.omega_body_rad_s
     rows[:, 16:25] = out.twist_cov[:, 3:6, 3:6].reshape(n, 9)
     rows[:, 25:28] = accel_m_s2
-    rows[:, 28:37] = (np.eye(3) * accel_var).reshape(9)
+    rows[:, 28:37:4] = accel_var
     return rows
 
 
@@ -176,7 +175,7 @@ def navigation_imu_rows(
     """
     nav = session.navigator
     accel = session.calibration.apply_accel(f_raw[np.searchsorted(t, out.stamp_s)])
-    accel_var = float(np.max(nav.noise.accel_vrw_m_s_sqrt_s) ** 2) * max(rate_hz, 1.0)
+    accel_var = float(nav.noise.accel_vrw_m_s_sqrt_s.max() ** 2) * max(rate_hz, 1.0)
     return imu_data_rows(out, accel - nav.accel_bias_m_s2, accel_var)
 
 

@@ -251,16 +251,15 @@ class StrapdownNode(Node):
         # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
         # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
         # what the latency is measured on.
-        odom_cdr = cdr.encode(
-            cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame),
-            out.stamp_s,
-            odometry_rows(out, self.q_base_imu),
-        )
-        for row in odom_cdr:
-            self.pub_odom.publish(row.tobytes())
+        odom_layout = cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame)
+        odom = odometry_rows(out, self.q_base_imu)
+        stamps = out.stamp_s.tolist()
+        for stamp, row in zip(stamps, odom, strict=True):
+            self.pub_odom.publish(cdr.encode_one(odom_layout, stamp, row))
+        imu_layout = cdr.layout(cdr.IMU_TYPE, self.frame_id)
         imu = navigation_imu_rows(out, session, t, f, self.rate.rate_hz or 1.0)
-        for row in cdr.encode(cdr.layout(cdr.IMU_TYPE, self.frame_id), out.stamp_s, imu):
-            self.pub_imu.publish(row.tobytes())
+        for stamp, row in zip(stamps, imu, strict=True):
+            self.pub_imu.publish(cdr.encode_one(imu_layout, stamp, row))
         self.published += len(out)
         self.last_pose_cov = out.pose_cov[-1]
 

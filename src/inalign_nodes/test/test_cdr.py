@@ -128,3 +128,13 @@ def test_single_message_decoder_refuses_other_layouts() -> None:
     assert decoder(raw[:10]) is None
     with pytest.raises(KeyError):
         cdr.MessageDecoder("nav_msgs/msg/Odometry")
+
+
+def test_one_message_packs_to_the_bytes_of_the_block_encoder() -> None:
+    rng = np.random.default_rng(5)
+    lay = cdr.layout("nav_msgs/msg/Odometry", "odom", "base_link")
+    stamps = [1.0, 1734567890.123456789, 12.9999999996, 0.5e-9, 1.5e-9, 7.0000000005]
+    values = rng.normal(size=(len(stamps), 85))
+    block = cdr.encode(lay, stamps, values)
+    for stamp, row, expected in zip(stamps, values, block, strict=True):
+        assert cdr.encode_one(lay, stamp, row) == expected.tobytes()
