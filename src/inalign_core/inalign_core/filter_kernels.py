@@ -1,12 +1,14 @@
-"""The Navigator's filter epoch and per-sample outputs as loops that numba compiles.
+"""The Navigator's filter epoch, its per-sample outputs and the GLRT as numba-compiled loops.
 
-The numpy code of :mod:`inalign_core.navigation`, :mod:`inalign_core.ekf` and
-:mod:`inalign_core.aiding` is the reference; these functions do the same arithmetic on
-float64 arrays in one compiled call each: a filter epoch (the order-2/3 Van Loan series and
-the prediction, then the gated ZARU, ZUPT, position-hold and magnetometer-heading updates,
-each fed back into the state before the next is formed) and the outputs of a batch of
-samples (each sample's covariance carried from its epoch, its body-frame twist, its ENU
-position). They agree with the numpy code to rounding (the tests compare them); the
+The numpy code of :mod:`inalign_core.navigation`, :mod:`inalign_core.error_model`,
+:mod:`inalign_core.ekf`, :mod:`inalign_core.aiding` and :mod:`inalign_core.static_detector`
+is the reference; these functions do the same arithmetic on float64 arrays in one compiled
+call each: a filter epoch (system matrix and noise density, the order-2/3 Van Loan series
+and the prediction, then the gated ZARU, ZUPT, position-hold and magnetometer-heading
+updates, each fed back into the state before the next is formed), the outputs of a batch
+of samples (each sample's covariance carried from its epoch, its body-frame twist, its ENU
+position) and the static detector's window statistic (bit for bit). The filter and
+outputs agree with the numpy code to rounding (the tests compare them); the
 covariance update is the Joseph form written out for a rank-m gain, ``P - K W^T - W K^T +
 K S K^T`` with ``W = P H^T + M``, which is the same expression as ``(I - KH) P (I - KH)^T +
 K R K^T`` with the cross-covariance terms, in O(n^2 m) instead of O(n^3).
@@ -26,7 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core import earth, strapdown
+from inalign_core import aiding, earth, strapdown
 from inalign_core import error_model as em
 from inalign_core.types import FloatArray
 
@@ -44,7 +46,7 @@ STATE_SIZE = 22
 _A = earth.A
 _E2 = earth.E2
 _OMEGA_E = earth.OMEGA_E
-_MIN_HORIZONTAL_FRACTION2 = 0.05**2  # as aiding._MIN_HORIZONTAL_FRACTION
+_MIN_HORIZONTAL_FRACTION2 = aiding._MIN_HORIZONTAL_FRACTION**2
 # The error model's F entries (compiled with the kernels, see Kernels).
 em_f_entries = em.f_entries
 

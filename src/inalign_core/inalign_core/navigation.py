@@ -315,6 +315,17 @@ def _covariance_series(records: list[_Epoch]) -> FloatArray:
     return out.reshape(4, len(records), 144)
 
 
+def _finite_rows(*arrays: FloatArray) -> npt.NDArray[np.bool_]:
+    """True for the rows (samples) where every array, (N,) or (N, 3), is finite."""
+    ok = np.isfinite(arrays[0])
+    if ok.ndim == 2:
+        ok = np.logical_and.reduce(ok, axis=1)
+    for a in arrays[1:]:
+        fine = np.isfinite(a)
+        ok &= np.logical_and.reduce(fine, axis=1) if fine.ndim == 2 else fine
+    return np.asarray(ok, dtype=np.bool_)
+
+
 def _as_series(a: npt.ArrayLike, n: int, name: str) -> FloatArray:
     arr = np.asarray(a, dtype=np.float64)
     if arr.shape != (n, 3):
@@ -551,8 +562,8 @@ class Navigator:
             st = np.asarray(static_flags, dtype=bool)
             if st.shape != (n,):
                 raise NavigationError(f"static_flags must have shape ({n},), got {st.shape}")
-        finite = np.isfinite(t) & np.all(np.isfinite(w), axis=1) & np.all(np.isfinite(f), axis=1)
-        mag_ok = np.zeros(n, dtype=bool) if m is None else np.all(np.isfinite(m), axis=1)
+        finite = _finite_rows(t, w, f)
+        mag_ok = np.zeros(n, dtype=bool) if m is None else _finite_rows(m)
         t_list = t.tolist()
         w_list = w.tolist()
         f_list = f.tolist()

@@ -494,9 +494,18 @@ class WindowDecision:
         """T (K,) of the windows ending at the K new samples (NaN before the first full
         window) and ``T < γ`` for them."""
         k = gyro_rad_s.shape[0]
+        w = self._w
+        if self._kernels is not None and k and self._gyro_tail.shape[0] == w - 1:
+            # Compiled, past the first window: every new sample ends a window.
+            gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
+            accel = np.concatenate((self._accel_tail, accel_m_s2))
+            statistic = np.empty(k)
+            self._kernels.glrt_windows(gyro, accel, self._kernel_config, statistic)
+            self._gyro_tail = gyro[k:] if k < w else gyro[k:].copy()
+            self._accel_tail = accel[k:] if k < w else accel[k:].copy()
+            return statistic, statistic < self.config.threshold
         statistic = np.full(k, np.nan)
         if k:
-            w = self._w
             gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
             accel = np.concatenate((self._accel_tail, accel_m_s2))
             if self._kernels is None:
