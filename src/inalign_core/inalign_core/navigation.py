@@ -1044,10 +1044,8 @@ class Navigator:
         # sample by sample, the calls until the next epoch need the same).
         series = np.zeros((len(covs), 4, 144))
         cached = self._kernel_series
-        later = set(np.array(out_epoch)[tau > 0.0].tolist()) if k > 1 else set()
-        if k == 1 and tau[0] > 0.0:
-            later = {out_epoch[0]}
-        for e in later:
+        later = {e for e, after in zip(out_epoch, tau.tolist(), strict=True) if after > 0.0}
+        for e in sorted(later):
             record = covs[e]
             if cached is not None and cached[0] is record:
                 series[e] = cached[1]

@@ -979,6 +979,11 @@ def compiled_kernel() -> Callable[..., None] | None:
     return _KERNEL.load()
 
 
+def loop_mode() -> str:
+    """The mode last given to :func:`use_compiled` ("auto" at start)."""
+    return _KERNEL.mode
+
+
 def compiled_chosen() -> bool:
     """Whether "compiled" was chosen (:func:`use_compiled`): the Navigators made from now on
     also run their filter epochs and outputs compiled (:mod:`inalign_core.filter_kernels`)."""

@@ -235,6 +235,16 @@ def _json_default(value: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    # A long bag switches to the compiled code for the run (below); the caller's choice
+    # comes back after it (the replay may run inside a longer-lived process).
+    mode = strapdown.loop_mode()
+    try:
+        return _run(args)
+    finally:
+        strapdown.use_compiled(mode)
+
+
+def _run(args: argparse.Namespace) -> int:
     replay = Replay(args)
     started = time.perf_counter()
     trace = FilterTrace()
