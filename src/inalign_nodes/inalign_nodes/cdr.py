@@ -102,8 +102,8 @@ def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.N
 def encode_one(lay: Layout, stamp_s: float, values: FloatArray) -> bytes:
     """One message as :func:`encode` serialises it (the same bytes), for a live node.
 
-    ``values`` (lay.doubles,) float64; packing one message this way costs a tenth of the
-    array version's calls.
+    ``values`` (lay.doubles,) float64; one message packed with a few bytes operations
+    instead of the dozen array operations of the block encoder.
     """
     sec, nsec = divmod(round(stamp_s * 1e9), 1_000_000_000)
     return b"".join(
