@@ -109,6 +109,15 @@ def correct_attitude(q_enu_flu: FloatArray, phi_rad: FloatArray) -> FloatArray:
     (4,) corrected, normalised attitude
     """
     px, py, pz = np.asarray(phi_rad, dtype=np.float64).tolist()
+    w, x, y, z = np.asarray(q_enu_flu, dtype=np.float64).tolist()
+    return np.array(rotate_by_phi(w, x, y, z, px, py, pz))
+
+
+def rotate_by_phi(
+    w: float, x: float, y: float, z: float, px: float, py: float, pz: float
+) -> tuple[float, float, float, float]:
+    """:func:`correct_attitude` on scalars, in the subset numba compiles (the compiled filter
+    epoch of :mod:`inalign_core.filter_kernels` feeds back with it too)."""
     t2 = px * px + py * py + pz * pz
     if t2 < 1e-8:
         # Series of cos(t/2) and sin(t/2)/t (truncation below 1e-22).
@@ -119,15 +128,12 @@ def correct_attitude(q_enu_flu: FloatArray, phi_rad: FloatArray) -> FloatArray:
         dw = math.cos(0.5 * t)
         k = math.sin(0.5 * t) / t
     dx, dy, dz = k * px, k * py, k * pz
-    w, x, y, z = np.asarray(q_enu_flu, dtype=np.float64).tolist()
-    r = [
-        dw * w - dx * x - dy * y - dz * z,
-        dw * x + dx * w + dy * z - dz * y,
-        dw * y - dx * z + dy * w + dz * x,
-        dw * z + dx * y - dy * x + dz * w,
-    ]
-    inv = 1.0 / math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2] + r[3] * r[3])
-    return np.array(r) * inv
+    r0 = dw * w - dx * x - dy * y - dz * z
+    r1 = dw * x + dx * w + dy * z - dz * y
+    r2 = dw * y - dx * z + dy * w + dz * x
+    r3 = dw * z + dx * y - dy * x + dz * w
+    inv = 1.0 / math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
+    return r0 * inv, r1 * inv, r2 * inv, r3 * inv
 
 
 def feed_back(x: FloatArray, state: CorrectedState) -> None:

@@ -19,16 +19,14 @@ chooses these kernels), so the outputs of a run never depend on how its input wa
 
 from __future__ import annotations
 
-import importlib
 import math
-import os
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core import aiding, earth, strapdown
+from inalign_core import aiding, earth, ekf, strapdown
 from inalign_core import error_model as em
 from inalign_core.types import FloatArray
 
@@ -47,8 +45,10 @@ _A = earth.A
 _E2 = earth.E2
 _OMEGA_E = earth.OMEGA_E
 _MIN_HORIZONTAL_FRACTION2 = aiding._MIN_HORIZONTAL_FRACTION**2
-# The error model's F entries (compiled with the kernels, see Kernels).
+# The error model's F entries and the EKF's attitude feedback (compiled with the kernels,
+# see Kernels).
 em_f_entries = em.f_entries
+ekf_rotate_by_phi = ekf.rotate_by_phi
 
 
 def _dcm(s: FloatArray, C: FloatArray) -> None:
@@ -66,7 +66,8 @@ def _dcm(s: FloatArray, C: FloatArray) -> None:
 
 
 def _matmul(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
-    """``out = a @ b``, skipping the zeros of ``a`` (the system matrix is sparse)."""
+    """``out = a @ b``, skipping the zeros of ``a`` (the system matrix is sparse); ``b`` may
+    be a transposed view (``a @ c.T``)."""
     rows, inner = a.shape
     cols = b.shape[1]
     for i in range(rows):
@@ -77,20 +78,6 @@ def _matmul(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
             if aik != 0.0:
                 for j in range(cols):
                     out[i, j] += aik * b[k, j]
-
-
-def _matmul_bt(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
-    """``out = a @ b.T``, skipping the zeros of ``a``."""
-    rows, inner = a.shape
-    cols = b.shape[0]
-    for i in range(rows):
-        for j in range(cols):
-            out[i, j] = 0.0
-        for k in range(inner):
-            aik = a[i, k]
-            if aik != 0.0:
-                for j in range(cols):
-                    out[i, j] += aik * b[j, k]
 
 
 def _predict(P: FloatArray, F: FloatArray, Qc: FloatArray, T: float, order: int) -> FloatArray:
@@ -121,13 +108,13 @@ def _predict(P: FloatArray, F: FloatArray, Qc: FloatArray, T: float, order: int)
         B[:, :] = 0.0
         for j in range(order + 1):
             B += GQ[j] * (1.0 / (j + k + 1))
-        _matmul_bt(G[k], B, C)
+        _matmul(G[k], B.T, C)
         Qd += C.T
     X = np.empty((n, n))
     _matmul(Phi, P, X)
     # (Phi X^T) = (X Phi^T)^T; symmetrised below.
     Pn = np.empty((n, n))
-    _matmul_bt(Phi, X, Pn)
+    _matmul(Phi, X.T, Pn)
     out = np.empty((n, n))
     for i in range(n):
         for j in range(n):
@@ -256,27 +243,7 @@ def _feed_back(x: FloatArray, s: FloatArray, n: int) -> None:
         for i in range(3):
             s[16 + i] += x[15 + i]
             s[19 + i] += x[18 + i]
-    # q <- rotvec_to_quat(phi) (x) q, normalised (ekf.correct_attitude).
-    px, py, pz = x[6], x[7], x[8]
-    t2 = px * px + py * py + pz * pz
-    if t2 < 1e-8:
-        dw = 1.0 - t2 / 8.0 + t2 * t2 / 384.0
-        k = 0.5 - t2 / 48.0 + t2 * t2 / 3840.0
-    else:
-        t = math.sqrt(t2)
-        dw = math.cos(0.5 * t)
-        k = math.sin(0.5 * t) / t
-    dx, dy, dz = k * px, k * py, k * pz
-    w, qx, qy, qz = s[0], s[1], s[2], s[3]
-    r0 = dw * w - dx * qx - dy * qy - dz * qz
-    r1 = dw * qx + dx * w + dy * qz - dz * qy
-    r2 = dw * qy - dx * qz + dy * w + dz * qx
-    r3 = dw * qz + dx * qy - dy * qx + dz * w
-    inv = 1.0 / math.sqrt(r0 * r0 + r1 * r1 + r2 * r2 + r3 * r3)
-    s[0] = r0 * inv
-    s[1] = r1 * inv
-    s[2] = r2 * inv
-    s[3] = r3 * inv
+    s[0], s[1], s[2], s[3] = ekf_rotate_by_phi(s[0], s[1], s[2], s[3], x[6], x[7], x[8])
     x[:] = 0.0
 
 
@@ -558,9 +525,9 @@ def covariance_series(F: FloatArray, P: FloatArray, Qc: FloatArray, out: FloatAr
     APAt = np.empty((12, 12))
     BPAt = np.empty((12, 12))
     BPBt = np.empty((12, 12))
-    _matmul_bt(AP, A12, APAt)
-    _matmul_bt(BP, A12, BPAt)
-    _matmul_bt(BP, B12, BPBt)
+    _matmul(AP, A12.T, APAt)
+    _matmul(BP, A12.T, BPAt)
+    _matmul(BP, B12.T, BPBt)
     for i in range(12):
         for j in range(12):
             k = 12 * i + j
@@ -724,20 +691,17 @@ class Kernels:
 
     def __init__(self, numba: Any) -> None:
         def jit(func: Callable[..., Any]) -> Any:
-            try:
-                return numba.njit(cache=True, nogil=True)(func)
-            except RuntimeError:  # no writable cache location: compile every time
-                return numba.njit(nogil=True)(func)
+            return strapdown.jit(numba, func)
 
         # The helpers become compiled functions in this module's namespace before the
         # kernels that call them are compiled (numba resolves globals at compile time).
         g = globals()
         g["em_f_entries"] = jit(em.f_entries)
+        g["ekf_rotate_by_phi"] = jit(ekf.rotate_by_phi)
         for name in (
             "_system",
             "_dcm",
             "_matmul",
-            "_matmul_bt",
             "_predict",
             "_update",
             "_feed_back",
@@ -804,13 +768,6 @@ def warm_up() -> bool:
 def load() -> Kernels | None:
     """The compiled kernels, or None without numba (or with ``INALIGN_NO_NUMBA=1``)."""
     if not _LOADED:
-        kernels = None
-        if os.environ.get("INALIGN_NO_NUMBA", "") in ("", "0"):
-            try:
-                numba = importlib.import_module("numba")
-            except ImportError:
-                numba = None
-            if numba is not None:
-                kernels = Kernels(numba)
-        _LOADED.append(kernels)
+        numba = strapdown.numba_module()
+        _LOADED.append(None if numba is None else Kernels(numba))
     return _LOADED[0]

@@ -315,7 +315,7 @@ def _covariance_series(records: list[_Epoch]) -> FloatArray:
     return out.reshape(4, len(records), 144)
 
 
-def _finite_rows(*arrays: FloatArray) -> npt.NDArray[np.bool_]:
+def finite_rows(*arrays: FloatArray) -> npt.NDArray[np.bool_]:
     """True for the rows (samples) where every array, (N,) or (N, 3), is finite."""
     ok = np.isfinite(arrays[0])
     if ok.ndim == 2:
@@ -562,8 +562,8 @@ class Navigator:
             st = np.asarray(static_flags, dtype=bool)
             if st.shape != (n,):
                 raise NavigationError(f"static_flags must have shape ({n},), got {st.shape}")
-        finite = _finite_rows(t, w, f)
-        mag_ok = np.zeros(n, dtype=bool) if m is None else _finite_rows(m)
+        finite = finite_rows(t, w, f)
+        mag_ok = np.zeros(n, dtype=bool) if m is None else finite_rows(m)
         t_list = t.tolist()
         w_list = w.tolist()
         f_list = f.tolist()
@@ -758,18 +758,8 @@ class Navigator:
         else:
             Phi, Qd = em.van_loan(F, Qc, T)
         self.ekf.predict(Phi, Qd)
-        self.stats.filter_steps += 1
         self._C_prev_epoch = C_now
-        self._acc_dt = 0.0
-        self._acc[:] = [0.0] * 9
-
-        if static and not self._was_static:
-            self._hold_lla = (lat, lon, h)
-        self._was_static = static
-        use_mag = mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9
-        if use_mag:
-            self._last_mag_stamp = stamp
-            self._pending_mag = None
+        use_mag = self._close_interval(static, mag, stamp, (lat, lon, h))
         if not (static or use_mag):
             self._epoch_record = self._record(stamp, F, Qc)
             return
@@ -836,16 +826,57 @@ class Navigator:
             else:
                 apply(meas)
         if changed:
-            sd.set_filter_state(
-                state.q_enu_flu, state.v_enu_m_s, state.lat_rad, state.lon_rad, state.h_m
+            self._take_corrections(
+                state.q_enu_flu,
+                state.v_enu_m_s,
+                (state.lat_rad, state.lon_rad, state.h_m),
+                state.gyro_bias_rad_s,
+                state.accel_bias_m_s2,
+                state.gyro_scale,
+                state.accel_scale,
             )
-            self._bg = state.gyro_bias_rad_s.tolist()
-            self._ba = state.accel_bias_m_s2.tolist()
-            if cfg.scale_factors:
-                self._sg = state.gyro_scale.tolist()
-                self._sa = state.accel_scale.tolist()
             self._C_prev_epoch = _dcm(state.q_enu_flu)
         self._epoch_record = self._record(stamp, F, Qc)
+
+    def _close_interval(
+        self,
+        static: bool,
+        mag: list[float] | None,
+        stamp: float,
+        lla: tuple[float, float, float],
+    ) -> bool:
+        """An epoch's bookkeeping: the interval's sums reset, the held position taken at the
+        start of a rest; returns whether the epoch uses the magnetometer reading (which is
+        then consumed)."""
+        self.stats.filter_steps += 1
+        self._acc_dt = 0.0
+        self._acc[:] = [0.0] * 9
+        if static and not self._was_static:
+            self._hold_lla = lla
+        self._was_static = static
+        use_mag = mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9
+        if use_mag:
+            self._last_mag_stamp = stamp
+            self._pending_mag = None
+        return use_mag
+
+    def _take_corrections(
+        self,
+        q_enu_flu: FloatArray,
+        v_enu_m_s: FloatArray,
+        lla: tuple[float, float, float],
+        gyro_bias: FloatArray,
+        accel_bias: FloatArray,
+        gyro_scale: FloatArray,
+        accel_scale: FloatArray,
+    ) -> None:
+        """The filter-corrected state and sensor corrections into the strapdown."""
+        self._strapdown.set_filter_state(q_enu_flu, v_enu_m_s, *lla)
+        self._bg = gyro_bias.tolist()
+        self._ba = accel_bias.tolist()
+        if self.config.scale_factors:
+            self._sg = gyro_scale.tolist()
+            self._sa = accel_scale.tolist()
 
     def _compiled_epoch(
         self,
@@ -870,17 +901,10 @@ class Navigator:
             params[fk.P_GRAVITY] = self._gravity(lat, h)
         elif not T_acc > 0.0:
             params[fk.P_SF_ENU : fk.P_SF_ENU + 3] = sd.specific_force_enu
-        self.stats.filter_steps += 1
-        self._acc_dt = 0.0
-        self._acc[:] = [0.0] * 9
-        if static and not self._was_static:
-            self._hold_lla = (lat, lon, h)
-        self._was_static = static
         flags = self._kernel_flags.copy()
         flags[fk.F_STATIC] = int(static)
-        if mag is not None and stamp - self._last_mag_stamp >= self._mag_period - 1e-9:
-            self._last_mag_stamp = stamp
-            self._pending_mag = None
+        if self._close_interval(static, mag, stamp, (lat, lon, h)):
+            assert mag is not None
             flags[fk.F_MAG] = 1
             params[fk.P_MAG : fk.P_MAG + 3] = mag
         if static:
@@ -918,12 +942,16 @@ class Navigator:
                 raise ekf.EkfError(f"measurement {name!r}: {problem}")
         self.ekf.adopt(P, outcomes)
         if any(accepted for _, accepted in outcomes):
-            sd.set_filter_state(s[0:4], s[4:7], float(s[7]), float(s[8]), float(s[9]))
-            self._bg = s[10:13].tolist()
-            self._ba = s[13:16].tolist()
-            if cfg.scale_factors:
-                self._sg = s[16:19].tolist()
-                self._sa = s[19:22].tolist()
+            # (The kernel has put the corrected attitude into _C_prev_epoch.)
+            self._take_corrections(
+                s[0:4],
+                s[4:7],
+                (float(s[7]), float(s[8]), float(s[9])),
+                s[10:13],
+                s[13:16],
+                s[16:19],
+                s[19:22],
+            )
         self._epoch_record = self._record(stamp, F, Qc)
 
     def _gravity(self, lat: float, h: float) -> float:

@@ -19,7 +19,7 @@ import numpy.typing as npt
 from inalign_core import earth
 from inalign_core.alignment import MODES, AlignmentResult, gravity_sigma
 from inalign_core.imu import Calibration, NoiseModel
-from inalign_core.navigation import NavConfig, Navigator, NavOutput
+from inalign_core.navigation import NavConfig, Navigator, NavOutput, finite_rows
 from inalign_core.static_detector import GlrtConfig, WindowDecision
 from inalign_core.types import FloatArray
 
@@ -146,7 +146,7 @@ class NavigationSession:
         m: FloatArray | None = None
         if mag_t is not None:
             m = np.asarray(mag_t, dtype=np.float64).reshape(n, 3).copy()
-            ok = np.isfinite(m).all(axis=1)
+            ok = finite_rows(m)
             if ok.all():
                 m = self.calibration.apply_mag(m)
             elif ok.any():
@@ -154,9 +154,7 @@ class NavigationSession:
         static = None
         if self._detector is not None:
             # The detector only takes clean, increasing samples; others get no aiding.
-            fine = (
-                np.isfinite(t) & np.isfinite(w).all(axis=1) & np.isfinite(f).all(axis=1)
-            ).tolist()
+            fine = finite_rows(t, w, f).tolist()
             increasing: list[int] = []
             last = self._last_stamp
             for k, (clean, stamp) in enumerate(zip(fine, t.tolist(), strict=True)):

@@ -494,29 +494,24 @@ class WindowDecision:
         """T (K,) of the windows ending at the K new samples (NaN before the first full
         window) and ``T < γ`` for them."""
         k = gyro_rad_s.shape[0]
+        if not k:
+            return np.empty(0), np.zeros(0, dtype=bool)
         w = self._w
-        if self._kernels is not None and k and self._gyro_tail.shape[0] == w - 1:
-            # Compiled, past the first window: every new sample ends a window.
-            gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
-            accel = np.concatenate((self._accel_tail, accel_m_s2))
-            statistic = np.empty(k)
-            self._kernels.glrt_windows(gyro, accel, self._kernel_config, statistic)
-            self._gyro_tail = gyro[k:] if k < w else gyro[k:].copy()
-            self._accel_tail = accel[k:] if k < w else accel[k:].copy()
-            return statistic, statistic < self.config.threshold
+        gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
+        accel = np.concatenate((self._accel_tail, accel_m_s2))
+        if self._kernels is None:
+            stat = glrt_statistic(gyro, accel, self.config)
+        else:
+            stat = np.empty(max(gyro.shape[0] - w + 1, 0))
+            self._kernels.glrt_windows(gyro, accel, self._kernel_config, stat)
+        self._gyro_tail = gyro[-(w - 1) :].copy()
+        self._accel_tail = accel[-(w - 1) :].copy()
+        if stat.size == k:
+            # Past the first window: every new sample ends one.
+            return stat, stat < self.config.threshold
         statistic = np.full(k, np.nan)
-        if k:
-            gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
-            accel = np.concatenate((self._accel_tail, accel_m_s2))
-            if self._kernels is None:
-                stat = glrt_statistic(gyro, accel, self.config)
-            else:
-                stat = np.empty(max(gyro.shape[0] - w + 1, 0))
-                self._kernels.glrt_windows(gyro, accel, self._kernel_config, stat)
-            if stat.size:
-                statistic[k - stat.size :] = stat
-            self._gyro_tail = gyro[-(w - 1) :].copy()
-            self._accel_tail = accel[-(w - 1) :].copy()
+        if stat.size:
+            statistic[k - stat.size :] = stat
         with np.errstate(invalid="ignore"):
             window_static = statistic < self.config.threshold
         return statistic, window_static

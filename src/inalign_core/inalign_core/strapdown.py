@@ -32,6 +32,7 @@ import os
 from collections.abc import Callable, MutableSequence, Sequence
 from dataclasses import dataclass, replace
 from math import cos, sin, sqrt
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -929,6 +930,27 @@ def mechanize(
 _COMPILE_AFTER = 50_000
 
 
+def numba_module() -> Any:
+    """numba, or None when it is not installed or ``INALIGN_NO_NUMBA=1`` is set.
+
+    Optional: inalign_core needs only numpy and scipy.
+    """
+    if os.environ.get("INALIGN_NO_NUMBA", "") not in ("", "0"):
+        return None
+    try:
+        return importlib.import_module("numba")
+    except ImportError:
+        return None
+
+
+def jit(numba: Any, func: Callable[..., Any]) -> Any:
+    """``func`` compiled by numba, cached on disk where a writable cache location exists."""
+    try:
+        return numba.njit(cache=True, nogil=True)(func)
+    except RuntimeError:  # no writable cache location: compile every time
+        return numba.njit(nogil=True)(func)
+
+
 class _Kernel:
     """Which mechanization loop runs: plain Python, or numba's compilation of the same code."""
 
@@ -942,17 +964,9 @@ class _Kernel:
         """The compiled kernel (compiled or taken from numba's cache now), or None."""
         if not self.loaded:
             self.loaded = True
-            if os.environ.get("INALIGN_NO_NUMBA", "") in ("", "0"):
-                try:
-                    # Optional: inalign_core needs only numpy and scipy.
-                    numba = importlib.import_module("numba")
-                except ImportError:
-                    numba = None
-                if numba is not None:
-                    try:
-                        self.compiled = numba.njit(cache=True, nogil=True)(mechanize)
-                    except RuntimeError:  # no writable cache location: compile every time
-                        self.compiled = numba.njit(nogil=True)(mechanize)
+            numba = numba_module()
+            if numba is not None:
+                self.compiled = jit(numba, mechanize)
         return self.compiled
 
     def pick(self, n: int) -> Callable[..., None] | None:
