@@ -77,6 +77,11 @@ class NavSessionConfig:
         )
 
 
+# Stamps closer than this are the same sample: a stamp sent through a message's integer
+# nanoseconds can come back one float64 step away (2.4e-7 s at today's Unix times).
+SAME_STAMP_S = 1e-6
+
+
 class NavigationSession:
     """Calibration, static detection and the Navigator on a stream of raw samples.
 
@@ -135,17 +140,30 @@ class NavigationSession:
     ) -> NavOutput:
         """Navigate over raw samples; returns the outputs at the samples it used.
 
-        Samples at or before the last one used, and non-finite ones, never reach the filter
-        (the Navigator counts them in ``navigator.stats``).
+        Samples at or before the alignment's last one (within :data:`SAME_STAMP_S`) are
+        ignored and counted in ``navigator.stats.before_start``; the detector takes only
+        clean samples after the last one used, and the Navigator drops non-finite ones and
+        stamps that do not increase (counted in ``navigator.stats``).
         """
         t = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
         n = t.shape[0]
+        gyro = np.asarray(gyro_rad_s, np.float64).reshape(n, 3)
+        accel = np.asarray(accel_m_s2, np.float64).reshape(n, 3)
+        mag = None if mag_t is None else np.asarray(mag_t, dtype=np.float64).reshape(n, 3)
+        early = t <= self.start_s + SAME_STAMP_S
+        if early.any():
+            # The alignment's last sample (its state is the start) and older ones.
+            self.navigator.stats.before_start += int(np.count_nonzero(early))
+            keep = ~early
+            t, gyro, accel = t[keep], gyro[keep], accel[keep]
+            mag = None if mag is None else mag[keep]
+            n = t.shape[0]
         with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf rows are dropped below
-            w = self.calibration.apply_gyro(np.asarray(gyro_rad_s, np.float64).reshape(n, 3))
-            f = self.calibration.apply_accel(np.asarray(accel_m_s2, np.float64).reshape(n, 3))
+            w = self.calibration.apply_gyro(gyro)
+            f = self.calibration.apply_accel(accel)
         m: FloatArray | None = None
-        if mag_t is not None:
-            m = np.asarray(mag_t, dtype=np.float64).reshape(n, 3).copy()
+        if mag is not None:
+            m = mag.copy()
             ok = finite_rows(m)
             if ok.all():
                 m = self.calibration.apply_mag(m)
