@@ -13,6 +13,7 @@ one numpy array. The tests check the bytes against rclpy's and rosbags' serialis
 from __future__ import annotations
 
 import functools
+import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -77,6 +78,17 @@ def layout(msgtype: str, frame_id: str, child_frame_id: str = "") -> Layout:
     return Layout(msgtype, prefix + b"\x00" * pad, DOUBLES[msgtype])
 
 
+def nanoseconds(stamp_s: float) -> int:
+    """The whole nanoseconds nearest to a stamp in seconds.
+
+    Seconds and fraction are rounded apart: ``stamp * 1e9`` alone is off by up to 128 ns at
+    today's Unix times (float64 spacing there is 238 ns), and its decoded stamp can come
+    back one float step away from the original.
+    """
+    sec = math.floor(stamp_s)
+    return sec * 1_000_000_000 + round((stamp_s - sec) * 1e9)
+
+
 def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.NDArray[np.uint8]:
     """Serialise N messages: returns an (N, size) byte array, one message per row.
 
@@ -88,7 +100,10 @@ def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.N
     """
     stamps = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
     flat = np.asarray(values, dtype=np.float64).reshape(stamps.shape[0], lay.doubles)
-    total_ns = np.round(stamps * 1e9).astype(np.int64)
+    whole = np.floor(stamps)
+    total_ns = whole.astype(np.int64) * 1_000_000_000 + np.round((stamps - whole) * 1e9).astype(
+        np.int64
+    )  # as nanoseconds() does
     sec, nsec = np.divmod(total_ns, 1_000_000_000)
     out = np.empty((stamps.shape[0], lay.size), dtype=np.uint8)
     out[:, :4] = np.frombuffer(_ENCAPSULATION_LE, dtype=np.uint8)
@@ -105,7 +120,7 @@ def encode_one(lay: Layout, stamp_s: float, values: FloatArray) -> bytes:
     ``values`` (lay.doubles,) float64; one message packed with a few bytes operations
     instead of the dozen array operations of the block encoder.
     """
-    sec, nsec = divmod(round(stamp_s * 1e9), 1_000_000_000)
+    sec, nsec = divmod(nanoseconds(stamp_s), 1_000_000_000)
     return b"".join(
         (_ENCAPSULATION_LE, _STAMP.pack(sec, nsec), lay.prefix, values.astype("<f8").tobytes())
     )

@@ -32,6 +32,7 @@ from inalign_core.rotation import (
     quat_to_xyzw,
 )
 from inalign_core.types import FloatArray
+from inalign_nodes import cdr
 
 IMU_DOUBLES = 37
 POSE_COV_DOUBLES = 43
@@ -40,7 +41,7 @@ ODOMETRY_DOUBLES = 85
 
 def stamp_parts(stamp_s: float) -> tuple[int, int]:
     """(sec, nanosec) of a stamp in seconds, rounded to the nanosecond."""
-    sec, nsec = divmod(round(stamp_s * 1e9), 1_000_000_000)
+    sec, nsec = divmod(cdr.nanoseconds(stamp_s), 1_000_000_000)
     return int(sec), int(nsec)
 
 

@@ -10,6 +10,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Imu, MagneticField
 
 from inalign_nodes import cdr
+from inalign_nodes.conversions import stamp_parts
 
 CASES = [
     ("sensor_msgs/msg/Imu", Imu, "imu_link", ""),
@@ -138,3 +139,20 @@ def test_one_message_packs_to_the_bytes_of_the_block_encoder() -> None:
     block = cdr.encode(lay, stamps, values)
     for stamp, row, expected in zip(stamps, values, block, strict=True):
         assert cdr.encode_one(lay, stamp, row) == expected.tobytes()
+
+
+def test_a_decoded_stamp_survives_encoding_and_decoding_again() -> None:
+    # Stamps as a node decodes them at today's Unix times (float64 spacing 238 ns): what it
+    # publishes with such a stamp (the alignment result) must decode to the same float.
+    rng = np.random.default_rng(11)
+    sec = rng.integers(1_700_000_000, 1_900_000_000, 2000)
+    nsec = rng.integers(0, 1_000_000_000, 2000)
+    stamps = sec + nsec * 1e-9
+    lay = cdr.layout("sensor_msgs/msg/Imu", "imu_link")
+    block = cdr.encode(lay, stamps, np.zeros((2000, 37)))
+    decoded = cdr.decode("sensor_msgs/msg/Imu", [row.tobytes() for row in block])
+    assert decoded is not None
+    np.testing.assert_array_equal(decoded[0], stamps)
+    for stamp in stamps[:200].tolist():
+        sec_, nsec_ = stamp_parts(stamp)
+        assert sec_ + nsec_ * 1e-9 == stamp
