@@ -12,6 +12,8 @@ tangent frame at a reference point ``lla0 = [lat0_rad, lon0_rad, h0_m]``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -69,6 +71,14 @@ def gravity(lat_rad: npt.ArrayLike, h_m: npt.ArrayLike) -> FloatArray:
     h = _f64(h_m)
     g0 = GAMMA_E * (1.0 + _K_SOMIGLIANA * s2) / np.sqrt(1.0 - E2 * s2)
     return _f64(g0 * (1.0 - 2.0 / A * (1.0 + F + _M - 2.0 * F * s2) * h + 3.0 * h * h / A**2))
+
+
+def gravity_at(lat_rad: float, h_m: float) -> float:
+    """:func:`gravity` at one point, on Python floats (also compiled by numba)."""
+    sl = math.sin(lat_rad)
+    s2 = sl * sl
+    g0 = GAMMA_E * (1.0 + _K_SOMIGLIANA * s2) / math.sqrt(1.0 - E2 * s2)
+    return g0 * (1.0 - 2.0 / A * (1.0 + F + _M - 2.0 * F * s2) * h_m + 3.0 * h_m * h_m / A**2)
 
 
 def gravity_enu(lat_rad: npt.ArrayLike, h_m: npt.ArrayLike) -> FloatArray:

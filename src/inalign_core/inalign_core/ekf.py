@@ -360,6 +360,24 @@ class ErrorStateEkf:
             else:
                 self.rejected[name] = self.rejected.get(name, 0) + 1
 
+    def adopt_counts(
+        self,
+        P: FloatArray,
+        accepted: dict[str, int],
+        rejected: dict[str, int],
+        last_accepted: int,
+    ) -> None:
+        """:meth:`adopt` for several epochs computed elsewhere at once: the covariance after
+        the last, the updates accepted and rejected per measurement over all of them, and
+        how many the last epoch accepted."""
+        self.P = P
+        self.x = np.zeros(self.n_states)
+        self._updates_since_predict = last_accepted
+        for counts, total in ((accepted, self.accepted), (rejected, self.rejected)):
+            for name, count in counts.items():
+                if count:
+                    total[name] = total.get(name, 0) + count
+
     def reset_state(self) -> None:
         """Zero the error state after its estimate has been fed back."""
         self.x = np.zeros(self.n_states)

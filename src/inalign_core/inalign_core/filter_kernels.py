@@ -45,10 +45,12 @@ _A = earth.A
 _E2 = earth.E2
 _OMEGA_E = earth.OMEGA_E
 _MIN_HORIZONTAL_FRACTION2 = aiding._MIN_HORIZONTAL_FRACTION**2
-# The error model's F entries and the EKF's attitude feedback (compiled with the kernels,
-# see Kernels).
+# The error model's F entries, the EKF's attitude feedback, normal gravity and the
+# strapdown's mechanization (compiled with the kernels, see Kernels).
 em_f_entries = em.f_entries
 ekf_rotate_by_phi = ekf.rotate_by_phi
+earth_gravity_at = earth.gravity_at
+sd_mechanize: Callable[..., None] = strapdown.mechanize  # arrays for its lists
 
 
 def _dcm(s: FloatArray, C: FloatArray) -> None:
@@ -559,90 +561,595 @@ def outputs(
     scale (3), sample interval; ``frame`` (15,): white gyro variance (3), the ENU origin in
     ECEF (3), ``c_ecef_enu`` (9, row-major).
     """
+    work = _output_work()
+    for r in range(samples.shape[0]):
+        e = sel[r]
+        _output_row(
+            samples[r],
+            samples[r, 10:13],
+            samples[r, 13],
+            P[e],
+            series[e],
+            epochs[e],
+            frame,
+            out[r],
+            work,
+        )
+
+
+def _output_work() -> FloatArray:
+    """Scratch space of :func:`_output_row`."""
+    return np.zeros(9 + 144 + 54 + 54)
+
+
+def _output_row(
+    state: FloatArray,
+    gyro: FloatArray,
+    tau: float,
+    P: FloatArray,
+    series: FloatArray,
+    epoch: FloatArray,
+    frame: FloatArray,
+    out: FloatArray,
+    work: FloatArray,
+) -> None:
+    """One sample's outputs (a row of :func:`outputs`): ``state`` q, v, lat, lon, h after it,
+    ``gyro`` its reading, ``tau`` the seconds since its epoch, whose covariance ``P``,
+    ``series`` and gyro bias, scale and sample interval (``epoch``) hold at it."""
     pose_index = (0, 1, 2, 6, 7, 8)
     gyro_white_var = frame[0:3]
     origin_ecef = frame[3:6]
     c_ecef_enu = frame[6:15].reshape((3, 3))
-    rows = samples
-    C = np.empty((3, 3))
-    Po = np.empty((12, 12))
-    J = np.zeros((6, 9))
-    JP = np.empty((6, 9))
-    for r in range(rows.shape[0]):
-        e = sel[r]
-        t = samples[r, 13]
-        pose = out[r, OUT_POSE : OUT_POSE + 36].reshape((6, 6))
-        twist = out[r, OUT_TWIST : OUT_TWIST + 36].reshape((6, 6))
+    C = work[0:9].reshape((3, 3))
+    Po = work[9:153].reshape((12, 12))
+    J = work[153:207].reshape((6, 9))
+    JP = work[207:261].reshape((6, 9))
+    pose = out[OUT_POSE : OUT_POSE + 36].reshape((6, 6))
+    twist = out[OUT_TWIST : OUT_TWIST + 36].reshape((6, 6))
+    for i in range(12):
+        for j in range(12):
+            Po[i, j] = P[i, j]
+    if tau > 0.0:
         for i in range(12):
             for j in range(12):
-                Po[i, j] = P[e, i, j]
-        if t > 0.0:
-            for i in range(12):
-                for j in range(12):
-                    k = 12 * i + j
-                    g = series[e, 3, k] * t
-                    g += series[e, 2, k]
-                    g *= t
-                    g += series[e, 1, k]
-                    g *= t
-                    g += series[e, 0, k]
-                    g *= t
-                    Po[i, j] += g
-        for i in range(6):
-            for j in range(6):
-                pose[i, j] = Po[pose_index[i], pose_index[j]]
-        _dcm(rows[r], C)
-        ve, vn, vu = rows[r, 4], rows[r, 5], rows[r, 6]
-        lat, lon, h = rows[r, 7], rows[r, 8], rows[r, 9]
-        # Twist error: J = [[C_bn, -C_bn [v x], 0], [0, 0, I]] over (dv, phi, dbg).
+                k = 12 * i + j
+                g = series[3, k] * tau
+                g += series[2, k]
+                g *= tau
+                g += series[1, k]
+                g *= tau
+                g += series[0, k]
+                g *= tau
+                Po[i, j] += g
+    for i in range(6):
+        for j in range(6):
+            pose[i, j] = Po[pose_index[i], pose_index[j]]
+    _dcm(state, C)
+    ve, vn, vu = state[4], state[5], state[6]
+    lat, lon, h = state[7], state[8], state[9]
+    # Twist error: J = [[C_bn, -C_bn [v x], 0], [0, 0, I]] over (dv, phi, dbg).
+    for i in range(3):
+        c0, c1, c2 = C[0, i], C[1, i], C[2, i]
+        J[i, 0] = c0
+        J[i, 1] = c1
+        J[i, 2] = c2
+        J[i, 3] = -(c1 * vu - c2 * vn)
+        J[i, 4] = -(c2 * ve - c0 * vu)
+        J[i, 5] = -(c0 * vn - c1 * ve)
+        J[3 + i, 6 + i] = 1.0
+    for i in range(6):
+        for j in range(9):
+            acc = 0.0
+            for k in range(9):
+                acc += J[i, k] * Po[3 + k, 3 + j]
+            JP[i, j] = acc
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(9):
+                acc += JP[i, k] * J[j, k]
+            twist[i, j] = acc
+    for i in range(3):
+        twist[3 + i, 3 + i] += gyro_white_var[i] / epoch[6]
+    for i in range(6):
+        for j in range(i + 1, 6):
+            avg = 0.5 * (twist[i, j] + twist[j, i])
+            twist[i, j] = avg
+            twist[j, i] = avg
+    # Body velocity, body rate relative to ENU (gyro less Earth and transport rate).
+    sl, cl = math.sin(lat), math.cos(lat)
+    w2 = 1.0 - _E2 * sl * sl
+    rn = _A / math.sqrt(w2)
+    rm = rn * (1.0 - _E2) / w2
+    wi0 = -vn / (rm + h)
+    wi1 = _OMEGA_E * cl + ve / (rn + h)
+    wi2 = _OMEGA_E * sl + ve * (sl / cl) / (rn + h)
+    for i in range(3):
+        out[OUT_VEL_BODY + i] = C[0, i] * ve + C[1, i] * vn + C[2, i] * vu
+        w_corr = (gyro[i] - epoch[i]) / (1.0 + epoch[3 + i])
+        out[OUT_OMEGA_BODY + i] = w_corr - (C[0, i] * wi0 + C[1, i] * wi1 + C[2, i] * wi2)
+    # ENU position: ECEF difference from the origin rotated into ENU.
+    d0 = (rn + h) * cl * math.cos(lon) - origin_ecef[0]
+    d1 = (rn + h) * cl * math.sin(lon) - origin_ecef[1]
+    d2 = (rn * (1.0 - _E2) + h) * sl - origin_ecef[2]
+    for j in range(3):
+        out[OUT_POS + j] = d0 * c_ecef_enu[0, j] + d1 * c_ecef_enu[1, j] + d2 * c_ecef_enu[2, j]
+
+
+def _layout(*fields: tuple[str, int]) -> tuple[dict[str, int], int]:
+    """Offsets of named fields laid out one after the other, and the total size."""
+    offsets: dict[str, int] = {}
+    size = 0
+    for name, width in fields:
+        offsets[name] = size
+        size += width
+    return offsets, size
+
+
+# The Navigator's state for :func:`navigate`, one float64 array: the strapdown's state (22,
+# strapdown.mechanize), its stamp, the sensor corrections (gyro bias, accelerometer bias,
+# gyro scale, accelerometer scale), the interval's sums (9) and length, the previous sample
+# (stamp, gyro, accel), the last sample interval and static flag, the pending magnetometer
+# reading, the attitude at the last epoch (C, 9 row-major), whether the last epoch was at
+# rest, the held position, the stamp of the last magnetometer update, the gravity cache
+# (lat, h, g), the last epoch's record (gyro bias, gyro scale, sample interval, stamp),
+# whether its covariance series is computed, the sample where the kernel stopped; then
+# what stays fixed over the call (the configuration).
+_NS, NS_SIZE = _layout(
+    ("s", 22),
+    ("stamp", 1),
+    ("corr", 12),
+    ("acc", 9),
+    ("acc_dt", 1),
+    ("prev", 7),
+    ("have_prev", 1),
+    ("last_dt", 1),
+    ("last_static", 1),
+    ("pending", 3),
+    ("has_pending", 1),
+    ("c_prev", 9),
+    ("was_static", 1),
+    ("hold", 3),
+    ("has_hold", 1),
+    ("last_mag", 1),
+    ("g_cache", 3),
+    ("rec", 8),
+    ("series_ok", 1),
+    ("stop", 1),
+    ("start", 1),
+    ("max_gap", 1),
+    ("rest_period", 1),
+    ("moving_period", 1),
+    ("mag_period", 1),
+    ("period", 1),
+    ("use_mag", 1),
+    ("hold_height", 1),
+    ("zaru", 1),
+    ("zupt", 1),
+    ("position_hold", 1),
+)
+NS_S, NS_STAMP, NS_CORR, NS_ACC, NS_ACC_DT = (
+    _NS[k] for k in ("s", "stamp", "corr", "acc", "acc_dt")
+)
+NS_PREV, NS_HAVE_PREV, NS_LAST_DT, NS_LAST_STATIC = (
+    _NS[k] for k in ("prev", "have_prev", "last_dt", "last_static")
+)
+NS_PENDING, NS_HAS_PENDING, NS_C_PREV, NS_WAS_STATIC = (
+    _NS[k] for k in ("pending", "has_pending", "c_prev", "was_static")
+)
+NS_HOLD, NS_HAS_HOLD, NS_LAST_MAG, NS_G_CACHE, NS_REC = (
+    _NS[k] for k in ("hold", "has_hold", "last_mag", "g_cache", "rec")
+)
+NS_SERIES_OK, NS_STOP, NS_START, NS_MAX_GAP = (
+    _NS[k] for k in ("series_ok", "stop", "start", "max_gap")
+)
+NS_REST_PERIOD, NS_MOVING_PERIOD, NS_MAG_PERIOD, NS_PERIOD = (
+    _NS[k] for k in ("rest_period", "moving_period", "mag_period", "period")
+)
+NS_USE_MAG, NS_HOLD_HEIGHT, NS_ZARU, NS_ZUPT, NS_POSITION_HOLD = (
+    _NS[k] for k in ("use_mag", "hold_height", "zaru", "zupt", "position_hold")
+)
+# :func:`navigate`'s counters (int64): NavStats' (samples, before_start, non_monotonic,
+# non_finite, gaps, filter_steps, mag_unusable), accepted and rejected updates per
+# measurement, the accepted updates of the last epoch, and after a failed update its
+# measurement and outcome.
+C_SAMPLES, C_BEFORE_START, C_NON_MONOTONIC, C_NON_FINITE, C_GAPS = range(5)
+C_FILTER_STEPS, C_MAG_UNUSABLE, C_ACCEPTED, C_REJECTED = 5, 6, 7, 11
+C_LAST_ACCEPTED, C_ERROR_MEASUREMENT, C_ERROR_OUTCOME, COUNTS_SIZE = 15, 16, 17, 18
+# :func:`navigate`'s status: all samples taken; stopped before sample ``ns[NS_STOP]`` (a
+# gap longer than the compiled prediction covers: the caller goes on from there); an
+# update failed (counts say which and how).
+DONE, STOPPED, FAILED = range(3)
+# The longest filter step the compiled prediction takes (order-3 series).
+MAX_COMPILED_STEP_S = 1.0
+# Columns of :func:`navigate`'s input rows: stamp, gyro (3), accel (3), magnetometer (3),
+# static flag (1.0 at rest).
+IN_T, IN_GYRO, IN_ACCEL, IN_MAG, IN_STATIC, IN_SIZE = 0, 1, 4, 7, 10, 11
+
+
+def _gravity(ns: FloatArray, lat: float, h: float) -> float:
+    """``Navigator._gravity``: normal gravity, recomputed only when the position moved."""
+    c = NS_G_CACHE
+    if not (abs(lat - ns[c]) < 1e-6 and abs(h - ns[c + 1]) < 1e-2):
+        ns[c] = lat
+        ns[c + 1] = h
+        ns[c + 2] = earth_gravity_at(lat, h)
+    return float(ns[c + 2])
+
+
+def _epoch(
+    T: float,
+    static: bool,
+    with_mag: bool,
+    stamp: float,
+    ns: FloatArray,
+    s: FloatArray,
+    acc: FloatArray,
+    P: FloatArray,
+    qc_const: FloatArray,
+    params: FloatArray,
+    base_flags: IntArray,
+    C_prev: FloatArray,
+    counts: IntArray,
+) -> tuple[bool, FloatArray, FloatArray, FloatArray]:
+    """``Navigator._compiled_epoch`` on :func:`navigate`'s state: the parameters of
+    :func:`filter_epoch`, the interval's bookkeeping, the epoch, the corrections taken
+    into the strapdown state ``s`` and the epoch's record; ``acc`` the interval's sums (zeroed
+    here). Returns (ok, P, F, Qc)."""
+    T_acc = ns[NS_ACC_DT]
+    lat, lon, h = s[7], s[8], s[9]
+    params[P_T] = T
+    params[P_T_ACC] = T_acc
+    for i in range(9):
+        params[P_ACC + i] = acc[i]
+    if static:
+        params[P_GRAVITY] = _gravity(ns, lat, h)
+    elif not T_acc > 0.0:
         for i in range(3):
-            c0, c1, c2 = C[0, i], C[1, i], C[2, i]
-            J[i, 0] = c0
-            J[i, 1] = c1
-            J[i, 2] = c2
-            J[i, 3] = -(c1 * vu - c2 * vn)
-            J[i, 4] = -(c2 * ve - c0 * vu)
-            J[i, 5] = -(c0 * vn - c1 * ve)
-            J[3 + i, 6 + i] = 1.0
-        for i in range(6):
-            for j in range(9):
-                acc = 0.0
-                for k in range(9):
-                    acc += J[i, k] * Po[3 + k, 3 + j]
-                JP[i, j] = acc
-        for i in range(6):
-            for j in range(6):
-                acc = 0.0
-                for k in range(9):
-                    acc += JP[i, k] * J[j, k]
-                twist[i, j] = acc
+            params[P_SF_ENU + i] = s[19 + i]
+    flags = base_flags.copy()
+    flags[F_STATIC] = 1 if static else 0
+    # Navigator._close_interval
+    counts[C_FILTER_STEPS] += 1
+    ns[NS_ACC_DT] = 0.0
+    acc[:] = 0.0
+    if static and ns[NS_WAS_STATIC] == 0.0:
+        ns[NS_HOLD] = lat
+        ns[NS_HOLD + 1] = lon
+        ns[NS_HOLD + 2] = h
+        ns[NS_HAS_HOLD] = 1.0
+    ns[NS_WAS_STATIC] = 1.0 if static else 0.0
+    if (
+        with_mag
+        and ns[NS_HAS_PENDING] != 0.0
+        and stamp - ns[NS_LAST_MAG] >= ns[NS_MAG_PERIOD] - 1e-9
+    ):
+        ns[NS_LAST_MAG] = stamp
+        ns[NS_HAS_PENDING] = 0.0
+        flags[F_MAG] = 1
         for i in range(3):
-            twist[3 + i, 3 + i] += gyro_white_var[i] / epochs[e, 6]
-        for i in range(6):
-            for j in range(i + 1, 6):
-                avg = 0.5 * (twist[i, j] + twist[j, i])
-                twist[i, j] = avg
-                twist[j, i] = avg
-        # Body velocity, body rate relative to ENU (gyro less Earth and transport rate).
-        sl, cl = math.sin(lat), math.cos(lat)
-        w2 = 1.0 - _E2 * sl * sl
-        rn = _A / math.sqrt(w2)
-        rm = rn * (1.0 - _E2) / w2
-        wi0 = -vn / (rm + h)
-        wi1 = _OMEGA_E * cl + ve / (rn + h)
-        wi2 = _OMEGA_E * sl + ve * (sl / cl) / (rn + h)
+            params[P_MAG + i] = ns[NS_PENDING + i]
+    if static:
+        if ns[NS_ZARU] != 0.0 and T_acc > 0.0:
+            flags[F_ZARU] = 1
+            flags[F_ZARU_CROSS] = 1 if T_acc == T else 0
+        flags[F_ZUPT] = 1 if ns[NS_ZUPT] != 0.0 else 0
+        if ns[NS_POSITION_HOLD] != 0.0 and ns[NS_HAS_HOLD] != 0.0:
+            flags[F_HOLD] = 1
+            for i in range(3):
+                params[P_HOLD_LLA + i] = ns[NS_HOLD + i]
+    fs = np.empty(STATE_SIZE)
+    for i in range(10):
+        fs[i] = s[i]
+    for i in range(12):
+        fs[10 + i] = ns[NS_CORR + i]
+    report = np.empty(8)
+    Pn, F, Qc = filter_epoch(P, qc_const, fs, C_prev, params, flags, report)
+    accepted = 0
+    for i in range(4):
+        outcome = int(report[i])
+        if outcome == UNUSABLE:
+            counts[C_MAG_UNUSABLE] += 1
+        elif outcome == ACCEPTED:
+            counts[C_ACCEPTED + i] += 1
+            accepted += 1
+        elif outcome == REJECTED:
+            counts[C_REJECTED + i] += 1
+        elif outcome != SKIPPED:
+            counts[C_ERROR_MEASUREMENT] = i
+            counts[C_ERROR_OUTCOME] = outcome
+            return False, Pn, F, Qc
+    counts[C_LAST_ACCEPTED] = accepted
+    if accepted:
+        # Navigator._take_corrections (Strapdown.set_filter_state normalises q).
+        w, x, y, z = fs[0], fs[1], fs[2], fs[3]
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        for i in range(4):
+            s[i] = fs[i] / norm
+        for i in range(4, 10):
+            s[i] = fs[i]
+        for i in range(12):
+            ns[NS_CORR + i] = fs[10 + i]
+    # Navigator._record
+    rec = NS_REC
+    for i in range(3):
+        ns[rec + i] = ns[NS_CORR + i]
+        ns[rec + 3 + i] = ns[NS_CORR + 6 + i]
+    ns[rec + 6] = ns[NS_LAST_DT] if ns[NS_LAST_DT] > 0.0 else ns[NS_PERIOD]
+    ns[rec + 7] = stamp
+    ns[NS_SERIES_OK] = 0.0
+    return True, Pn, F, Qc
+
+
+def _corrections(ns: FloatArray, corr: FloatArray) -> None:
+    """The strapdown's corrections (biases, 1 + scale factors) from the state."""
+    for i in range(6):
+        corr[i] = ns[NS_CORR + i]
+    for i in range(6, 12):
+        corr[i] = 1.0 + ns[NS_CORR + i]
+
+
+def navigate(
+    inp: FloatArray,
+    ns: FloatArray,
+    P: FloatArray,
+    record: tuple[FloatArray, FloatArray, FloatArray],
+    series: FloatArray,
+    qc_const: FloatArray,
+    params: FloatArray,
+    base_flags: IntArray,
+    frame: FloatArray,
+    counts: IntArray,
+) -> tuple[
+    int, FloatArray, tuple[FloatArray, FloatArray, FloatArray], FloatArray, FloatArray, IntArray
+]:
+    """``Navigator.process`` in one compiled call: strapdown, filter epochs and outputs.
+
+    ``inp`` (N, :data:`IN_SIZE`) the samples (NaN magnetometer rows: none); ``ns``
+    (:data:`NS_SIZE`) the Navigator's state, updated in place; ``P`` its covariance;
+    ``record`` (P, F, Qc) of the last epoch and ``series`` (4, 144) its covariance series
+    (valid where ``ns[NS_SERIES_OK]``); ``qc_const``, ``params``, ``base_flags`` as for
+    :func:`filter_epoch`, ``frame`` as for :func:`outputs`; ``counts``
+    (:data:`COUNTS_SIZE`) accumulated.
+
+    Returns (status, P, record, series, out, index): ``out`` (M, 10 + :data:`OUT_SIZE`)
+    holds each accepted sample's q, v, lat, lon, h, then its :func:`outputs` row, and
+    ``index`` (M,) its row in ``inp``. The samples run as in ``Navigator.process``: the
+    same increments reach the strapdown in the same runs, so the numbers are those of the
+    Navigator's compiled epochs.
+    """
+    n_in = inp.shape[0]
+    out = np.empty((n_in, 10 + OUT_SIZE))
+    index = np.empty(n_in, dtype=np.int64)
+    run = np.empty(7 * n_in + 7)
+    states = np.empty(10 * n_in + 10)
+    s = ns[NS_S : NS_S + 22].copy()
+    acc = ns[NS_ACC : NS_ACC + 9].copy()
+    C_prev = ns[NS_C_PREV : NS_C_PREV + 9].copy().reshape((3, 3))
+    corr = np.empty(12)
+    _corrections(ns, corr)
+    work = _output_work()
+    rec_P, rec_F, rec_Qc = record
+    hold_height = ns[NS_HOLD_HEIGHT] != 0.0
+    use_mag = ns[NS_USE_MAG] != 0.0
+    start = ns[NS_START]
+    max_gap = ns[NS_MAX_GAP]
+    status = DONE
+    slot = 0  # outputs so far
+    run_len = 0  # samples in the run not yet integrated (the last run_len slots)
+    emitted = 0  # outputs written (the slots before the run)
+    for k in range(n_in):
+        tk = inp[k, IN_T]
+        finite = math.isfinite(tk)
+        for c in range(1, 7):
+            finite = finite and math.isfinite(inp[k, c])
+        if not finite:
+            counts[C_NON_FINITE] += 1
+            continue
+        if tk < start:
+            counts[C_BEFORE_START] += 1
+            continue
+        epoch_here = False
+        if ns[NS_HAVE_PREV] != 0.0:
+            dt = tk - ns[NS_PREV]
+            if not dt > 0.0:
+                counts[C_NON_MONOTONIC] += 1
+                continue
+            gap = dt > max_gap
+            if gap and ns[NS_ACC_DT] + dt > MAX_COMPILED_STEP_S:
+                status = STOPPED
+                ns[NS_STOP] = k
+                break
+            if gap or (
+                (inp[k, IN_STATIC] != 0.0) != (ns[NS_LAST_STATIC] != 0.0) and ns[NS_ACC_DT] > 0.0
+            ):
+                # The run so far is integrated and output before the epoch: a gap (not
+                # integrated: the state is held, the covariance grows over it), or a change
+                # between rest and motion (a filter interval never mixes them).
+                if run_len:
+                    sd_mechanize(s, run, 0, run_len, states, slot - run_len, hold_height, corr, acc)
+                    run_len = 0
+                while emitted < slot:
+                    _emit(
+                        emitted,
+                        inp,
+                        index,
+                        states,
+                        rec_P,
+                        series,
+                        ns,
+                        rec_F,
+                        rec_Qc,
+                        frame,
+                        out,
+                        work,
+                    )
+                    emitted += 1
+                if gap:
+                    counts[C_GAPS] += 1
+                    ok, P, F, Qc = _epoch(
+                        ns[NS_ACC_DT] + dt,
+                        False,
+                        False,
+                        tk,
+                        ns,
+                        s,
+                        acc,
+                        P,
+                        qc_const,
+                        params,
+                        base_flags,
+                        C_prev,
+                        counts,
+                    )
+                else:
+                    ok, P, F, Qc = _epoch(
+                        ns[NS_ACC_DT],
+                        ns[NS_LAST_STATIC] != 0.0,
+                        True,
+                        ns[NS_PREV],
+                        ns,
+                        s,
+                        acc,
+                        P,
+                        qc_const,
+                        params,
+                        base_flags,
+                        C_prev,
+                        counts,
+                    )
+                rec_P, rec_F, rec_Qc = P, F, Qc
+                _corrections(ns, corr)
+                if not ok:
+                    status = FAILED
+                    break
+            if gap:
+                ns[NS_STAMP] = tk
+                for i in range(10):
+                    states[10 * slot + i] = s[i]
+            else:
+                is_static = inp[k, IN_STATIC] != 0.0
+                ns[NS_LAST_STATIC] = 1.0 if is_static else 0.0
+                h = 0.5 * dt
+                j = 7 * run_len
+                for i in range(3):
+                    run[j + i] = (ns[NS_PREV + 1 + i] + inp[k, IN_GYRO + i]) * h
+                    run[j + 3 + i] = (ns[NS_PREV + 4 + i] + inp[k, IN_ACCEL + i]) * h
+                run[j + 6] = dt
+                run_len += 1
+                ns[NS_LAST_DT] = dt
+                ns[NS_ACC_DT] += dt
+                ns[NS_STAMP] += dt
+                if use_mag:
+                    mag_ok = True
+                    for c in range(IN_MAG, IN_MAG + 3):
+                        mag_ok = mag_ok and math.isfinite(inp[k, c])
+                    if mag_ok:
+                        for i in range(3):
+                            ns[NS_PENDING + i] = inp[k, IN_MAG + i]
+                        ns[NS_HAS_PENDING] = 1.0
+                period = ns[NS_REST_PERIOD] if is_static else ns[NS_MOVING_PERIOD]
+                epoch_here = ns[NS_ACC_DT] + 0.5 * dt >= period
+        else:
+            ns[NS_HAVE_PREV] = 1.0
+            ns[NS_STAMP] = tk
+            for i in range(10):
+                states[10 * slot + i] = s[i]
+        ns[NS_PREV] = tk
         for i in range(3):
-            out[r, OUT_VEL_BODY + i] = C[0, i] * ve + C[1, i] * vn + C[2, i] * vu
-            w_corr = (samples[r, 10 + i] - epochs[e, i]) / (1.0 + epochs[e, 3 + i])
-            out[r, OUT_OMEGA_BODY + i] = w_corr - (C[0, i] * wi0 + C[1, i] * wi1 + C[2, i] * wi2)
-        # ENU position: ECEF difference from the origin rotated into ENU.
-        d0 = (rn + h) * cl * math.cos(lon) - origin_ecef[0]
-        d1 = (rn + h) * cl * math.sin(lon) - origin_ecef[1]
-        d2 = (rn * (1.0 - _E2) + h) * sl - origin_ecef[2]
-        for j in range(3):
-            out[r, OUT_POS + j] = (
-                d0 * c_ecef_enu[0, j] + d1 * c_ecef_enu[1, j] + d2 * c_ecef_enu[2, j]
+            ns[NS_PREV + 1 + i] = inp[k, IN_GYRO + i]
+            ns[NS_PREV + 4 + i] = inp[k, IN_ACCEL + i]
+        index[slot] = k
+        slot += 1
+        if epoch_here:
+            sd_mechanize(s, run, 0, run_len, states, slot - run_len, hold_height, corr, acc)
+            run_len = 0
+            # The samples before this one hold the last epoch's covariance; this one gets
+            # the new epoch's, and its state after the epoch's feedback.
+            while emitted < slot - 1:
+                _emit(
+                    emitted, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work
+                )
+                emitted += 1
+            ok, P, F, Qc = _epoch(
+                ns[NS_ACC_DT],
+                inp[k, IN_STATIC] != 0.0,
+                True,
+                tk,
+                ns,
+                s,
+                acc,
+                P,
+                qc_const,
+                params,
+                base_flags,
+                C_prev,
+                counts,
             )
+            rec_P, rec_F, rec_Qc = P, F, Qc
+            _corrections(ns, corr)
+            if not ok:
+                status = FAILED
+                break
+            for i in range(10):
+                states[10 * (slot - 1) + i] = s[i]
+        if run_len == 0:
+            while emitted < slot:
+                _emit(
+                    emitted, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work
+                )
+                emitted += 1
+    if run_len:
+        sd_mechanize(s, run, 0, run_len, states, slot - run_len, hold_height, corr, acc)
+    while emitted < slot:
+        _emit(emitted, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work)
+        emitted += 1
+    counts[C_SAMPLES] += slot
+    for i in range(22):
+        ns[NS_S + i] = s[i]
+    for i in range(9):
+        ns[NS_ACC + i] = acc[i]
+    for i in range(3):
+        for j in range(3):
+            ns[NS_C_PREV + 3 * i + j] = C_prev[i, j]
+    return status, P, (rec_P, rec_F, rec_Qc), series, out[:slot], index[:slot]
+
+
+def _emit(
+    r: int,
+    inp: FloatArray,
+    index: IntArray,
+    states: FloatArray,
+    rec_P: FloatArray,
+    series: FloatArray,
+    ns: FloatArray,
+    rec_F: FloatArray,
+    rec_Qc: FloatArray,
+    frame: FloatArray,
+    out: FloatArray,
+    work: FloatArray,
+) -> None:
+    """Output ``r`` of :func:`navigate` (its state and :func:`_output_row`) with the last
+    epoch's record; that epoch's covariance series is computed at its first later sample."""
+    k = index[r]
+    tau = inp[k, IN_T] - ns[NS_REC + 7]
+    if tau > 0.0 and ns[NS_SERIES_OK] == 0.0:
+        covariance_series(rec_F, rec_P, rec_Qc, series)
+        ns[NS_SERIES_OK] = 1.0
+    row = out[r]
+    for i in range(10):
+        row[i] = states[10 * r + i]
+    _output_row(
+        row[0:10],
+        inp[k, IN_GYRO : IN_GYRO + 3],
+        tau,
+        rec_P,
+        series,
+        ns[NS_REC : NS_REC + 7],
+        frame,
+        row[10:],
+        work,
+    )
 
 
 def glrt_windows(gyro: FloatArray, accel: FloatArray, config: FloatArray, out: FloatArray) -> None:
@@ -698,6 +1205,8 @@ class Kernels:
         g = globals()
         g["em_f_entries"] = jit(em.f_entries)
         g["ekf_rotate_by_phi"] = jit(ekf.rotate_by_phi)
+        g["earth_gravity_at"] = jit(earth.gravity_at)
+        g["sd_mechanize"] = strapdown.compiled_kernel()
         for name in (
             "_system",
             "_dcm",
@@ -706,11 +1215,20 @@ class Kernels:
             "_update",
             "_feed_back",
             "_report",
+            "_output_work",
+            "_output_row",
+            "_gravity",
+            "_corrections",
+            "_emit",
         ):
             g[name] = jit(g[name])
         self.filter_epoch = jit(filter_epoch)
+        g["filter_epoch"] = self.filter_epoch
         self.covariance_series = jit(covariance_series)
+        g["covariance_series"] = self.covariance_series
+        g["_epoch"] = jit(_epoch)
         self.outputs = jit(outputs)
+        self.navigate = jit(navigate)
         self.glrt_windows = jit(glrt_windows)
 
 
@@ -755,6 +1273,24 @@ def warm_up() -> bool:
         epochs,
         np.zeros(15),
         np.empty((1, OUT_SIZE)),
+    )
+    ns = np.zeros(NS_SIZE)
+    ns[NS_S] = 1.0
+    ns[NS_MAX_GAP] = ns[NS_REST_PERIOD] = ns[NS_MOVING_PERIOD] = ns[NS_PERIOD] = 0.01
+    ns[NS_REC + 6] = 0.01
+    inp = np.zeros((2, IN_SIZE))
+    inp[1, IN_T] = 0.01
+    kernels.navigate(
+        inp,
+        ns,
+        P,
+        (P, eye, eye),
+        np.empty((4, 144)),
+        eye,
+        params,
+        flags,
+        np.zeros(15),
+        np.zeros(COUNTS_SIZE, dtype=np.int64),
     )
     config = np.array([2.0, 0.0, 0.0, 0.0, 0.0, 9.8, 0.0, 1.0, 1.0])
     kernels.glrt_windows(np.zeros((2, 3)), np.zeros((2, 3)), config, np.empty(1))

@@ -251,6 +251,16 @@ class NavOutput:
         return int(self.stamp_s.shape[0])
 
 
+def concatenate_outputs(first: NavOutput, second: NavOutput) -> NavOutput:
+    """The outputs of two consecutive batches as one."""
+    return NavOutput(
+        **{
+            name: np.concatenate([getattr(first, name), getattr(second, name)])
+            for name in NavOutput.__dataclass_fields__
+        }
+    )
+
+
 @dataclass
 class NavStats:
     """Counters of what the Navigator did with its input.
@@ -439,7 +449,7 @@ class Navigator:
         params[fk.P_GATES + 1] = self.ekf.gate_threshold(1)
         params[fk.P_GATES + 3] = self.ekf.gate_threshold(3)
         self._kernel_params = params
-        self._kernel_qc = qc_const
+        self._kernel_qc = qc_const.copy()  # writable, as the kernels were compiled for
         self._kernel_flags = [0] * fk.FLAGS_SIZE
         self._kernel_flags[fk.F_SCALE] = int(cfg.scale_factors)
         self._kernel_flags[fk.F_GYRO_ISOTROPIC] = int(np.all(gyro_psd == gyro_psd[0]))
@@ -448,6 +458,11 @@ class Navigator:
             [self._gyro_white_var, self._enu.origin_ecef, self._enu.c_ecef_enu.ravel()]
         )
         self._kernel_series: tuple[_Epoch, FloatArray] | None = None
+        self._kernel_flag_array = np.array(self._kernel_flags, dtype=np.int64)
+        # The whole batch in one compiled call (filter_kernels.navigate) where every filter
+        # step it can meet but a long gap's is within the compiled prediction's reach.
+        longest = max(self._period, self._moving_period) + cfg.max_gap_s
+        self._navigate_compiled = self._kernels is not None and longest <= fk.MAX_COMPILED_STEP_S
 
     # --- state ---------------------------------------------------------------------------
 
@@ -562,6 +577,21 @@ class Navigator:
             st = np.asarray(static_flags, dtype=bool)
             if st.shape != (n,):
                 raise NavigationError(f"static_flags must have shape ({n},), got {st.shape}")
+        if self._navigate_compiled and not self.ekf.x.any():
+            assert self._kernels is not None
+            return self._navigate(self._kernels, t, w, f, m, st)
+        return self._process(t, w, f, m, st)
+
+    def _process(
+        self,
+        t: FloatArray,
+        w: FloatArray,
+        f: FloatArray,
+        m: FloatArray | None,
+        st: npt.NDArray[np.bool_],
+    ) -> NavOutput:
+        """:meth:`process` on checked arrays, sample by sample in Python."""
+        n = t.shape[0]
         finite = finite_rows(t, w, f)
         mag_ok = np.zeros(n, dtype=bool) if m is None else finite_rows(m)
         t_list = t.tolist()
@@ -688,6 +718,194 @@ class Navigator:
         return self._outputs(t, w, out_index, states, out_epoch, covs)
 
     # --- internals -----------------------------------------------------------------------
+
+    def _navigate(
+        self,
+        kernels: filter_kernels.Kernels,
+        t: FloatArray,
+        w: FloatArray,
+        f: FloatArray,
+        m: FloatArray | None,
+        st: npt.NDArray[np.bool_],
+    ) -> NavOutput:
+        """:meth:`process` in one compiled call (:func:`filter_kernels.navigate`), with the
+        Navigator's state handed to the kernel and taken back after it."""
+        fk = filter_kernels
+        n = t.shape[0]
+        inp = np.empty((n, fk.IN_SIZE))
+        inp[:, fk.IN_T] = t
+        inp[:, fk.IN_GYRO : fk.IN_GYRO + 3] = w
+        inp[:, fk.IN_ACCEL : fk.IN_ACCEL + 3] = f
+        inp[:, fk.IN_MAG : fk.IN_MAG + 3] = math.nan if m is None else m
+        inp[:, fk.IN_STATIC] = st
+        use_mag = m is not None and self.config.mag_heading
+        ns = self._kernel_state(use_mag)
+        record = self._epoch_record
+        cached = self._kernel_series
+        if cached is not None and cached[0] is record:
+            series = cached[1]
+            ns[fk.NS_SERIES_OK] = 1.0
+        else:
+            series = np.empty((4, 144))
+        counts = np.zeros(fk.COUNTS_SIZE, dtype=np.int64)
+        status, P, (rec_P, rec_F, rec_Qc), series, out, index = kernels.navigate(
+            inp,
+            ns,
+            self.ekf.P,
+            (record.P, record.F, record.Qc),
+            series,
+            self._kernel_qc,
+            self._kernel_params,
+            self._kernel_flag_array,
+            self._kernel_frame,
+            counts,
+        )
+        self._take_kernel_state(ns, counts, P, (rec_P, rec_F, rec_Qc), series)
+        if status == fk.FAILED:
+            name = fk.MEASUREMENT_NAMES[counts[fk.C_ERROR_MEASUREMENT]]
+            problem = (
+                "innovation is not finite"
+                if counts[fk.C_ERROR_OUTCOME] == fk.NOT_FINITE
+                else "innovation covariance is not positive definite"
+            )
+            raise ekf.EkfError(f"measurement {name!r}: {problem}")
+        k = out.shape[0]
+        result = NavOutput(
+            stamp_s=t[index],
+            q_enu_flu=out[:, 0:4],
+            pos_enu_m=out[:, 10 + fk.OUT_POS : 13 + fk.OUT_POS],
+            vel_enu_m_s=out[:, 4:7],
+            vel_body_m_s=out[:, 10 + fk.OUT_VEL_BODY : 13 + fk.OUT_VEL_BODY],
+            omega_body_rad_s=out[:, 10 + fk.OUT_OMEGA_BODY : 13 + fk.OUT_OMEGA_BODY],
+            pose_cov=out[:, 10 + fk.OUT_POSE : 46 + fk.OUT_POSE].reshape(k, 6, 6),
+            twist_cov=out[:, 10 + fk.OUT_TWIST : 46 + fk.OUT_TWIST].reshape(k, 6, 6),
+        )
+        if status == fk.STOPPED:
+            # A gap longer than the compiled prediction covers: the rest in Python.
+            first = int(ns[fk.NS_STOP])
+            rest = self._process(
+                t[first:], w[first:], f[first:], None if m is None else m[first:], st[first:]
+            )
+            result = concatenate_outputs(result, rest)
+        return result
+
+    def _kernel_state(self, use_mag: bool) -> FloatArray:
+        """The Navigator's state as :func:`filter_kernels.navigate` takes it (``ns``)."""
+        cfg = self.config
+        sd = self._strapdown
+        prev = self._prev
+        pending = self._pending_mag
+        hold = self._hold_lla
+        record = self._epoch_record
+        state = [
+            *sd._s,
+            sd.stamp_s,
+            *self._bg,
+            *self._ba,
+            *self._sg,
+            *self._sa,
+            *self._acc,
+            self._acc_dt,
+            *(
+                (math.nan, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+                if prev is None
+                else (prev[0], *prev[1], *prev[2])
+            ),
+            float(prev is not None),
+            self._last_dt,
+            float(self._last_static),
+            *((0.0, 0.0, 0.0) if pending is None else pending),
+            float(pending is not None),
+            *self._C_prev_epoch.ravel().tolist(),
+            float(self._was_static),
+            *((0.0, 0.0, 0.0) if hold is None else hold),
+            float(hold is not None),
+            self._last_mag_stamp,
+            *self._g_cache,
+            *record.gyro_bias,
+            *record.gyro_scale,
+            record.dt,
+            record.stamp_s,
+            0.0,  # series_ok
+            0.0,  # stop
+            self._start_stamp,
+            cfg.max_gap_s,
+            self._period,
+            self._moving_period,
+            self._mag_period,
+            self._period,
+            float(use_mag),
+            float(sd.hold_height),
+            float(cfg.zaru_when_static),
+            float(cfg.zupt_when_static),
+            float(cfg.position_hold_when_static),
+        ]
+        return np.array(state, dtype=np.float64)
+
+    def _take_kernel_state(
+        self,
+        ns: FloatArray,
+        counts: npt.NDArray[np.int64],
+        P: FloatArray,
+        record: tuple[FloatArray, FloatArray, FloatArray],
+        series: FloatArray,
+    ) -> None:
+        """The state, counters and last epoch back from :func:`filter_kernels.navigate`."""
+        fk = filter_kernels
+        v = ns.tolist()
+        sd = self._strapdown
+        sd._s[:] = v[fk.NS_S : fk.NS_S + 22]
+        sd.stamp_s = v[fk.NS_STAMP]
+        c = fk.NS_CORR
+        self._bg, self._ba = v[c : c + 3], v[c + 3 : c + 6]
+        self._sg, self._sa = v[c + 6 : c + 9], v[c + 9 : c + 12]
+        self._acc[:] = v[fk.NS_ACC : fk.NS_ACC + 9]
+        self._acc_dt = v[fk.NS_ACC_DT]
+        if v[fk.NS_HAVE_PREV]:
+            p = fk.NS_PREV
+            self._prev = (v[p], v[p + 1 : p + 4], v[p + 4 : p + 7])
+        self._last_dt = v[fk.NS_LAST_DT]
+        self._last_static = bool(v[fk.NS_LAST_STATIC])
+        if v[fk.NS_HAS_PENDING]:
+            self._pending_mag = v[fk.NS_PENDING : fk.NS_PENDING + 3]
+        else:
+            self._pending_mag = None
+        self._C_prev_epoch = ns[fk.NS_C_PREV : fk.NS_C_PREV + 9].reshape(3, 3).copy()
+        self._was_static = bool(v[fk.NS_WAS_STATIC])
+        if v[fk.NS_HAS_HOLD]:
+            h = fk.NS_HOLD
+            self._hold_lla = (v[h], v[h + 1], v[h + 2])
+        self._last_mag_stamp = v[fk.NS_LAST_MAG]
+        g = fk.NS_G_CACHE
+        self._g_cache = (v[g], v[g + 1], v[g + 2])
+        stats = self.stats
+        stats.samples += int(counts[fk.C_SAMPLES])
+        stats.before_start += int(counts[fk.C_BEFORE_START])
+        stats.non_monotonic += int(counts[fk.C_NON_MONOTONIC])
+        stats.non_finite += int(counts[fk.C_NON_FINITE])
+        stats.gaps += int(counts[fk.C_GAPS])
+        stats.mag_unusable += int(counts[fk.C_MAG_UNUSABLE])
+        epochs = int(counts[fk.C_FILTER_STEPS])
+        stats.filter_steps += epochs
+        if epochs:
+            r = fk.NS_REC
+            self.ekf.adopt_counts(
+                P,
+                {
+                    name: int(counts[fk.C_ACCEPTED + i])
+                    for i, name in enumerate(fk.MEASUREMENT_NAMES)
+                },
+                {
+                    name: int(counts[fk.C_REJECTED + i])
+                    for i, name in enumerate(fk.MEASUREMENT_NAMES)
+                },
+                int(counts[fk.C_LAST_ACCEPTED]),
+            )
+            self._epoch_record = _Epoch(
+                record[0], v[r + 6], v[r : r + 3], v[r + 3 : r + 6], v[r + 7], record[1], record[2]
+            )
+        if v[fk.NS_SERIES_OK]:
+            self._kernel_series = (self._epoch_record, series)
 
     def _run_strapdown(self, run: list[float], states: list[float]) -> None:
         """Integrate raw increments with the current sensor corrections; states to ``states``."""
@@ -958,7 +1176,7 @@ class Navigator:
         """Normal gravity, recomputed only when the position has moved (about 1e-9 relative)."""
         lat_c, h_c, g = self._g_cache
         if not (abs(lat - lat_c) < 1e-6 and abs(h - h_c) < 1e-2):
-            g = float(earth.gravity(lat, h))
+            g = earth.gravity_at(lat, h)
             self._g_cache = (lat, h, g)
         return g
 

@@ -102,6 +102,86 @@ def test_compiled_epochs_and_outputs_equal_the_numpy_code(
     np.testing.assert_allclose(fast.accel_bias_m_s2, ref.accel_bias_m_s2, rtol=1e-10, atol=1e-16)
 
 
+def _troubled(record: tuple[FloatArray, ...]) -> tuple[FloatArray, ...]:
+    """The record with a short gap (within the compiled prediction), a long one (beyond it),
+    a NaN reading, a stamp going back and 1 s without magnetometer."""
+    stamps, gyro, accel, mag, static = (np.array(a) for a in record[:5])
+    stamps[1000:] += 0.5
+    stamps[1400:] += 3.0
+    stamps[1700:] += 0.3
+    gyro[1100] = np.nan
+    stamps[1200] = stamps[1199] - 0.001
+    mag[800:900] = np.nan
+    return stamps, gyro, accel, mag, static
+
+
+@pytest.mark.parametrize("chunk", [2000, 37, 1])
+@pytest.mark.parametrize("troubled", [False, True], ids=["clean", "troubled"])
+@pytest.mark.parametrize(
+    "config",
+    [
+        nav.NavConfig(),
+        nav.NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0, declination_rad=0.1),
+        nav.NavConfig(
+            scale_factors=True, position_hold_when_static=True, zaru_sigma_floor_rad_s=1e-4
+        ),
+        # Rest epochs every other sample: the samples after a change between rest and
+        # motion hold the covariance of the epoch that change closed.
+        nav.NavConfig(filter_rate_hz=50.0, moving_filter_rate_hz=10.0, mag_rate_hz=2.0),
+    ],
+    ids=["imu-rate", "moving-10hz", "scale-factors-hold", "rest-50hz"],
+)
+def test_the_compiled_batch_equals_the_compiled_epochs_bit_for_bit(
+    record: tuple[FloatArray, ...],
+    config: nav.NavConfig,
+    troubled: bool,
+    chunk: int,
+    compiled: None,
+) -> None:
+    # filter_kernels.navigate runs the whole batch (strapdown runs, epochs, outputs) in one
+    # call; the reference is the Python sample loop calling the compiled epoch and outputs.
+    stamps, gyro, accel, mag, static = _troubled(record) if troubled else record[:5]
+    runs = []
+    for whole_batch in (False, True):
+        navigator = _navigator(record, config, "compiled")
+        assert navigator._navigate_compiled
+        navigator._navigate_compiled = whole_batch
+        step = 2000 if not whole_batch else chunk
+        outs = [
+            navigator.process(
+                stamps[a : a + step],
+                gyro[a : a + step],
+                accel[a : a + step],
+                mag[a : a + step],
+                static[a : a + step],
+            )
+            for a in range(0, stamps.shape[0], step)
+        ]
+        out = outs[0]
+        for more in outs[1:]:
+            out = nav.concatenate_outputs(out, more)
+        runs.append((navigator, out))
+    (ref, out_ref), (fast, out_fast) = runs
+    assert fast.stats == ref.stats
+    if troubled:
+        assert (ref.stats.gaps, ref.stats.non_finite, ref.stats.non_monotonic) == (3, 1, 1)
+    assert fast.ekf.accepted == ref.ekf.accepted and fast.ekf.rejected == ref.ekf.rejected
+    for name in ("stamp_s", *OUTPUTS):
+        np.testing.assert_array_equal(getattr(out_fast, name), getattr(out_ref, name), name)
+    np.testing.assert_array_equal(fast.ekf.P, ref.ekf.P)
+    assert fast._strapdown._s == ref._strapdown._s
+    assert (fast._bg, fast._ba, fast._prev) == (ref._bg, ref._ba, ref._prev)
+
+
+def test_long_filter_steps_keep_the_sample_loop(
+    record: tuple[FloatArray, ...], compiled: None
+) -> None:
+    # Moving epochs every 2 s are beyond the compiled prediction's order-3 series.
+    navigator = _navigator(record, nav.NavConfig(moving_filter_rate_hz=0.5), "compiled")
+    assert navigator._kernels is not None and not navigator._navigate_compiled
+    assert _navigator(record, nav.NavConfig(), "python")._navigate_compiled is False
+
+
 def test_a_vertical_field_is_counted_as_unusable_by_both(
     record: tuple[FloatArray, ...], compiled: None
 ) -> None:
@@ -135,7 +215,12 @@ def test_warm_up_compiles_every_kernel(compiled: None) -> None:
     assert filter_kernels.warm_up()
     kernels = filter_kernels.load()
     assert kernels is not None
-    for kernel in (kernels.filter_epoch, kernels.covariance_series, kernels.outputs):
+    for kernel in (
+        kernels.filter_epoch,
+        kernels.covariance_series,
+        kernels.outputs,
+        kernels.navigate,
+    ):
         assert kernel.signatures, kernel
 
 
