@@ -25,6 +25,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 TMP = HERE / "tmp"
+RATES = (100.0, 266.67)  # live graph: the design rate and the 0xCB link limit
 
 
 def _machine() -> dict[str, str]:
@@ -166,8 +167,10 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
-    """The three nodes as processes against the emulator: latency to odometry/ins and CPU.
+def bench_live(rate_hz: float, seconds: float, graph: bool = False) -> dict[str, Any]:
+    """The three nodes against the emulator: latency to odometry/ins and CPU.
+
+    As three processes, or with ``graph`` in one (`inalign_graph`).
 
     Latency: from the return of the emulator's write of a record (CLOCK_MONOTONIC, shared by
     all processes) to the arrival of the odometry message whose stamp is that record's, in a
@@ -182,7 +185,7 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
     from gx2_driver.emulator import Gx2Emulator, static_source
 
     root = HERE.parent / "ros2_ws" / "install"
-    work = TMP / f"live_{rate_hz:g}"
+    work = TMP / f"live_{'graph_' if graph else ''}{rate_hz:g}"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     env = dict(os.environ)
@@ -202,6 +205,17 @@ def bench_live(rate_hz: float, seconds: float) -> dict[str, Any]:
         "alignment_node": (["inalign_nodes", "alignment_node"], fast),
         "strapdown_node": (["inalign_nodes", "strapdown_node"], []),
     }
+    if graph:
+        # One process; each parameter addressed to its node.
+        scoped = [f"gx2_node:port:={link}"] + [
+            f"alignment_node:{value}" for value in fast if value != "-p"
+        ]
+        commands = {
+            "inalign_graph": (
+                ["inalign_nodes", "inalign_graph"],
+                [arg for value in scoped for arg in ("-p", value)],
+            )
+        }
     probe_out = work / "probe.json"
     ready = work / "probe.json.ready"
     probe = subprocess.Popen(
@@ -443,7 +457,8 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
         if "numba_import_s" in core:
             lines += [
                 f"numba start-up: import {core['numba_import_s']:.2f} s, the kernels "
-                f"(strapdown, filter epoch, outputs, GLRT) {core['numba_first_call_s']:.2f} s "
+                "(strapdown, filter epoch, outputs, whole batch, GLRT) "
+                f"{core['numba_first_call_s']:.2f} s "
                 "from numba's cache (`filter_kernels.warm_up`; compiling them the first time "
                 "takes about half a minute, done by `make setup`). The nodes load them at "
                 "start; a replay of at least 50,000 samples too, shorter ones run the numpy "
@@ -473,19 +488,27 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
     if live:
         lines += [
             "",
-            "## Live graph (gx2_node, alignment_node, strapdown_node as processes, emulator)",
+            "## Live graph (gx2_node, alignment_node, strapdown_node against the emulator)",
             "",
-            "| rate Hz | records | odometry | latency median ms | p99 ms | CPU of one core "
-            "(gx2 / alignment / strapdown / total) |",
-            "|---|---|---|---|---|---|",
+            "| nodes | rate Hz | records | odometry | latency median ms | p99 ms | CPU of one "
+            "core |",
+            "|---|---|---|---|---|---|---|",
         ]
         for row in live:
             c = row["cpu_share"]
+            if "inalign_graph" in c:
+                layout, cpu = "one process (`inalign_graph`)", ""
+            else:
+                layout = "three processes"
+                cpu = (
+                    f" (gx2 {c['gx2_node'] * 100:.0f} %, alignment "
+                    f"{c['alignment_node'] * 100:.0f} %, strapdown "
+                    f"{c['strapdown_node'] * 100:.0f} %)"
+                )
             lines.append(
-                f"| {row['rate_hz']:.2f} | {row['records_written']} | {row['odometry_received']} "
-                f"| {row['latency_median_ms']:.2f} | {row['latency_p99_ms']:.2f} | "
-                f"{c['gx2_node'] * 100:.0f} % / {c['alignment_node'] * 100:.0f} % / "
-                f"{c['strapdown_node'] * 100:.0f} % / {row['cpu_share_total'] * 100:.0f} % |"
+                f"| {layout} | {row['rate_hz']:.2f} | {row['records_written']} | "
+                f"{row['odometry_received']} | {row['latency_median_ms']:.2f} | "
+                f"{row['latency_p99_ms']:.2f} | {row['cpu_share_total'] * 100:.0f} %{cpu} |"
             )
         lines.append(
             "\nLatency: from the emulator's write of a record (monotonic clock, shared by the "
@@ -507,7 +530,9 @@ def main() -> int:
     results: dict[str, Any] = {"machine": machine}
     results["core"] = bench_core()
     results["driver"] = bench_driver(args.driver_seconds)
-    results["live"] = [bench_live(100.0, args.live_seconds), bench_live(266.67, args.live_seconds)]
+    results["live"] = [
+        bench_live(rate, args.live_seconds, graph) for graph in (False, True) for rate in RATES
+    ]
     results["replay"] = bench_replay(args.quick)
     (HERE / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     text = _markdown(machine, results)
