@@ -7,8 +7,10 @@ call each: a filter epoch (system matrix and noise density, the order-2/3 Van Lo
 and the prediction, then the gated ZARU, ZUPT, position-hold and magnetometer-heading
 updates, each fed back into the state before the next is formed), the outputs of a batch
 of samples (each sample's covariance carried from its epoch, its body-frame twist, its ENU
-position) and the static detector's window statistic (bit for bit). The filter and
-outputs agree with the numpy code to rounding (the tests compare them); the
+position) and the static detector's window statistic (bit for bit); and a whole batch
+through the Navigator (:func:`navigate`: its sample loop, strapdown runs, epochs and outputs
+in one call, the same numbers as those kernels called from the Python loop, bit for bit).
+The filter and outputs agree with the numpy code to rounding (the tests compare them); the
 covariance update is the Joseph form written out for a rank-m gain, ``P - K W^T - W K^T +
 K S K^T`` with ``W = P H^T + M``, which is the same expression as ``(I - KH) P (I - KH)^T +
 K R K^T`` with the cross-covariance terms, in O(n^2 m) instead of O(n^3).

@@ -926,7 +926,11 @@ class Navigator:
         self, T: float, *, static: bool, mag: list[float] | None, stamp: float
     ) -> None:
         """Propagate the covariance over ``T`` seconds, then apply the aiding and feed back."""
-        if self._kernels is not None and T <= 1.0 and not self.ekf.x.any():
+        if (
+            self._kernels is not None
+            and T <= filter_kernels.MAX_COMPILED_STEP_S
+            and not self.ekf.x.any()
+        ):
             self._compiled_epoch(self._kernels, T, static, mag, stamp)
             return
         cfg = self.config
