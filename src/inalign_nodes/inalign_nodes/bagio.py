@@ -9,9 +9,10 @@ every message is decoded either way.
 For MCAP storage, the usual case (chunked and indexed files whose chunks follow one another
 in time, as rosbag2 and rosbags write them), the messages of the two topics are taken
 straight out of each chunk through the chunk's message index: the chunks rosbags opens, the
-messages it yields, in the order it yields them (by log time, ties in record order), without
-a Python object per record of the other topics. Anything else goes through rosbags'
-message iterator. Writing MCAP, a block of fixed-layout messages becomes its message records
+messages it yields, in the order it yields them (by log time, ties in record order), as
+arrays of record offsets: a block's messages are gathered from the chunks' bytes in one
+array, with no Python object per message. Anything else goes through rosbags' message
+iterator. Writing MCAP, a block of fixed-layout messages becomes its message records
 in one array (:meth:`BagWriter.write_block`): the same bytes the per-message writer produces.
 """
 
@@ -208,38 +209,94 @@ class ImuBagReader:
 
     def blocks(self) -> Iterator[ImuBlock]:
         """The samples in recording order, `block_size` IMU samples at a time."""
-        imu_raw: list[bytes | memoryview] = []
-        mag_raw: list[bytes | memoryview] = []
-        # mag_before[k]: how many IMU messages of this block preceded magnetometer message k
-        mag_before: list[int] = []
         try:
-            for is_imu, raw in self._messages():
-                if is_imu:
-                    imu_raw.append(raw)
-                    if len(imu_raw) == self.block_size:
-                        yield self._block(imu_raw, mag_raw, mag_before)
-                        imu_raw, mag_raw, mag_before = [], [], []
-                else:
-                    mag_raw.append(raw)
-                    mag_before.append(len(imu_raw))
+            storages = self._mcap_storages()
+            if storages is None:
+                yield from self._message_blocks()
+            else:
+                yield from self._chunk_blocks(storages)
         except (AnyReaderError, ReaderError, OSError, ValueError, KeyError, EOFError) as error:
             raise BagError(f"{self.path}: corrupt or truncated recording ({error})") from None
         except Exception as error:  # zstd/lz4/sqlite errors carry their own types
             raise BagError(f"{self.path}: corrupt or truncated recording ({error})") from None
-        if imu_raw:
-            yield self._block(imu_raw, mag_raw, mag_before)
 
-    def _messages(self) -> Iterator[tuple[bool, bytes | memoryview]]:
-        """(is IMU, CDR bytes) of the IMU and magnetometer messages in recording order."""
-        storages = self._mcap_storages()
-        if storages is not None:
-            for storage in storages:
-                yield from _mcap_messages(storage, self.imu_topic, self.mag_topic)
-            return
+    def _message_blocks(self) -> Iterator[ImuBlock]:
+        """:meth:`blocks` through rosbags' message iterator."""
+        imu_raw: list[bytes | memoryview] = []
+        mag_raw: list[bytes | memoryview] = []
+        # mag_before[k]: how many IMU messages of this block preceded magnetometer message k
+        mag_before: list[int] = []
         imu_ids = {c.id for c in self._imu}
         wanted = [*self._imu, *self._mag]
         for connection, _, raw in self._reader.messages(connections=wanted):
-            yield connection.id in imu_ids, raw
+            if connection.id in imu_ids:
+                imu_raw.append(raw)
+                if len(imu_raw) >= self.block_size:
+                    yield self._block(imu_raw, mag_raw, mag_before)
+                    imu_raw, mag_raw, mag_before = [], [], []
+            else:
+                mag_raw.append(raw)
+                mag_before.append(len(imu_raw))
+        if imu_raw:
+            yield self._block(imu_raw, mag_raw, mag_before)
+
+    def _chunk_blocks(self, storages: list[storage_mcap.McapReader]) -> Iterator[ImuBlock]:
+        """:meth:`blocks` from MCAP chunks (:func:`_mcap_chunks`), with no Python object per
+        message: the same blocks as :meth:`_message_blocks`."""
+        imu: list[_Records] = []  # the IMU messages of the block being filled
+        mag: list[_Records] = []  # its magnetometer messages
+        pending = 0  # IMU messages in ``imu``
+        for storage in storages:
+            for is_imu, starts, ends, raw in _mcap_chunks(storage, self.imu_topic, self.mag_topic):
+                imu_at = np.flatnonzero(is_imu)
+                mag_at = np.flatnonzero(~is_imu)
+                if mag_at.size:
+                    # The IMU messages of the block before each magnetometer message.
+                    before = pending + np.searchsorted(imu_at, mag_at)
+                    mag.append(_Records(raw, starts[mag_at], ends[mag_at], before))
+                if imu_at.size:
+                    imu.append(_Records(raw, starts[imu_at], ends[imu_at], _NO_COUNTS))
+                    pending += imu_at.size
+                while pending >= self.block_size:
+                    size = self.block_size
+                    block_imu, imu = _split(imu, size)
+                    cut = [int(np.searchsorted(r.before, size)) for r in mag]
+                    block_mag = [r.part(0, c) for r, c in zip(mag, cut, strict=True) if c]
+                    mag = [
+                        r.part(c, len(r), -size)
+                        for r, c in zip(mag, cut, strict=True)
+                        if c < len(r)
+                    ]
+                    pending -= size
+                    yield self._records_block(block_imu, block_mag)
+        if pending:
+            yield self._records_block(imu, mag)
+
+    def _records_block(self, imu: list[_Records], mag: list[_Records]) -> ImuBlock:
+        """The block of these message records (:meth:`_block` without a list of messages)."""
+        stamps, values = self._decode_records(imu, IMU_TYPE, 28)
+        if not mag:
+            return self._assemble(stamps, values, None, _NO_COUNTS)
+        before = np.concatenate([r.before for r in mag])
+        return self._assemble(stamps, values, self._decode_records(mag, MAG_TYPE, 3)[1], before)
+
+    def _decode_records(
+        self, records: list[_Records], msgtype: str, doubles: int
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`_decode` of message records: one gather of their bytes where they all have
+        one size, else message by message."""
+        lengths = np.concatenate([r.ends - r.starts for r in records])
+        if np.all(lengths == lengths[0]):
+            offsets = np.arange(int(lengths[0]))
+            rows = np.concatenate(
+                [np.frombuffer(r.raw, dtype=np.uint8)[r.starts[:, None] + offsets] for r in records]
+            )
+            fast = cdr.decode_rows(msgtype, rows)
+            if fast is not None:
+                stamps, values, frame_id = fast
+                self.counts.frame_ids.add(frame_id)
+                return stamps, values[:, :doubles]
+        return self._decode([m for r in records for m in r.messages()], msgtype, doubles)
 
     def _mcap_storages(self) -> list[storage_mcap.McapReader] | None:
         """The bag's MCAP files when their chunks can be read directly, else None."""
@@ -263,19 +320,29 @@ class ImuBagReader:
     ) -> ImuBlock:
         # Imu: orientation 4, its covariance 9, angular velocity 3, covariance 9, accel 3.
         stamps, values = self._decode(imu_raw, IMU_TYPE, 28)
-        n = len(imu_raw)
+        mag_values = self._decode(mag_raw, MAG_TYPE, 3)[1] if mag_raw else None
+        return self._assemble(stamps, values, mag_values, np.asarray(mag_before, dtype=np.int64))
+
+    def _assemble(
+        self,
+        stamps: FloatArray,
+        values: FloatArray,
+        mag_values: FloatArray | None,
+        mag_before: npt.NDArray[np.int64],
+    ) -> ImuBlock:
+        """A block from its decoded IMU messages (``values``: the Imu doubles) and
+        magnetometer messages, ``mag_before[k]`` the IMU messages before magnetometer k."""
+        n = stamps.shape[0]
         mag = np.full((n, 3), np.nan)
         self.counts.imu += n
-        if mag_raw:
-            _, mag_values = self._decode(mag_raw, MAG_TYPE, 3)
-            self.counts.mag += len(mag_raw)
+        if mag_values is not None:
+            self.counts.mag += mag_values.shape[0]
             # A magnetometer sample goes with the first IMU sample recorded after it; a later
             # one for the same IMU sample replaces an earlier one (numpy assignment keeps the
             # last). Only those recorded after the bag's last IMU sample have none.
-            index = np.asarray(mag_before)
-            keep = index < n
-            mag[index[keep]] = mag_values[keep]
-            self.counts.mag_attached += int(np.unique(index[keep]).size)
+            keep = mag_before < n
+            mag[mag_before[keep]] = mag_values[keep]
+            self.counts.mag_attached += int(np.unique(mag_before[keep]).size)
         return ImuBlock(
             stamps=stamps,
             gyro_rad_s=np.ascontiguousarray(values[:, 13:16]),
@@ -331,10 +398,11 @@ def _mcap_index(bio: Any, offset: int, channel: int) -> npt.NDArray[np.uint64]:
     return np.frombuffer(data, dtype="<u8").reshape(-1, 2)
 
 
-def _mcap_messages(
+def _mcap_chunks(
     storage: storage_mcap.McapReader, imu_topic: str, mag_topic: str | None
-) -> Iterator[tuple[bool, memoryview]]:
-    """(is IMU, data) of one MCAP file's IMU and magnetometer messages, in rosbags' order.
+) -> Iterator[tuple[npt.NDArray[np.bool_], npt.NDArray[np.int64], npt.NDArray[np.int64], bytes]]:
+    """One MCAP file's IMU and magnetometer messages in rosbags' order, chunk by chunk:
+    (is IMU, start and end of each message's data in the chunk, the chunk's bytes).
 
     Each chunk holding either topic (per its message index, as rosbags decides) is read and
     decompressed once; the records are located through the message index and checked.
@@ -385,10 +453,46 @@ def _mcap_messages(
             raise ReaderError("message index does not match its chunk's records")
         # rosbags yields a chunk's messages sorted by log time, ties in record order.
         order = np.lexsort((offsets, times))
-        view = memoryview(raw)
-        starts = (offsets[order] + _MESSAGE_HEADER).tolist()
-        for flag, a, b in zip(is_imu[order].tolist(), starts, ends[order].tolist(), strict=True):
-            yield flag, view[a:b]
+        yield is_imu[order], offsets[order] + _MESSAGE_HEADER, ends[order], raw
+
+
+_NO_COUNTS = np.empty(0, dtype=np.int64)
+
+
+@dataclass
+class _Records:
+    """Messages of one chunk (:func:`_mcap_chunks`), their data ``raw[starts:ends]``; for
+    magnetometer messages, ``before`` counts the IMU messages of the block before each."""
+
+    raw: bytes
+    starts: npt.NDArray[np.int64]
+    ends: npt.NDArray[np.int64]
+    before: npt.NDArray[np.int64]
+
+    def __len__(self) -> int:
+        return int(self.starts.shape[0])
+
+    def part(self, first: int, last: int, shift: int = 0) -> _Records:
+        """Messages ``first:last``, with ``shift`` added to ``before``."""
+        before = self.before[first:last] + shift if self.before.size else self.before
+        return _Records(self.raw, self.starts[first:last], self.ends[first:last], before)
+
+    def messages(self) -> list[memoryview]:
+        view = memoryview(self.raw)
+        return [view[a:b] for a, b in zip(self.starts.tolist(), self.ends.tolist(), strict=True)]
+
+
+def _split(records: list[_Records], count: int) -> tuple[list[_Records], list[_Records]]:
+    """The first ``count`` messages of ``records`` and the rest."""
+    head: list[_Records] = []
+    for i, r in enumerate(records):
+        if count < len(r):
+            if count:
+                head.append(r.part(0, count))
+            return head, [r.part(count, len(r)), *records[i + 1 :]]
+        head.append(r)
+        count -= len(r)
+    return head, []
 
 
 # rosbags closes an MCAP chunk after the message that takes it past this size.

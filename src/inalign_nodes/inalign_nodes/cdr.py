@@ -134,26 +134,32 @@ def decode(
     Returns None when the messages do not share one little-endian layout of `msgtype` (the
     caller then deserialises them one by one).
     """
-    first = raws[0]
-    if len(first) < 16 or bytes(first[:4]) != _ENCAPSULATION_LE:
+    size = len(raws[0])
+    if any(len(raw) != size for raw in raws):
+        return None
+    return decode_rows(msgtype, np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(-1, size))
+
+
+def decode_rows(
+    msgtype: str, data: npt.NDArray[np.uint8]
+) -> tuple[FloatArray, FloatArray, str] | None:
+    """:func:`decode` of N messages of one size given as the rows of ``data`` (N, size)."""
+    first = data[0].tobytes()
+    if len(first) < 16 or first[:4] != _ENCAPSULATION_LE:
         return None
     length = int.from_bytes(first[12:16], "little")
-    frame_id = bytes(first[16 : 16 + length - 1]).decode("utf-8", "replace")
+    frame_id = first[16 : 16 + length - 1].decode("utf-8", "replace")
     child = ""
     if msgtype in HAS_CHILD_FRAME:
         start = 16 + length + (-(12 + length)) % 4
         child_length = int.from_bytes(first[start : start + 4], "little")
-        child = bytes(first[start + 4 : start + 3 + child_length]).decode("utf-8", "replace")
+        child = first[start + 4 : start + 3 + child_length].decode("utf-8", "replace")
     lay = layout(msgtype, frame_id, child)
-    size = lay.size
-    prefix = bytes(first[12 : lay.values_offset])
-    if len(first) != size or prefix != lay.prefix:
+    prefix = first[12 : lay.values_offset]
+    if len(first) != lay.size or prefix != lay.prefix:
         return None
-    if any(len(raw) != size for raw in raws):
-        return None
-    data = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
     # Every message must carry the same encapsulation header and frame ids as the first.
-    expected = np.frombuffer(_ENCAPSULATION_LE + bytes(first[4:12]) + prefix, dtype=np.uint8)
+    expected = np.frombuffer(_ENCAPSULATION_LE + first[4:12] + prefix, dtype=np.uint8)
     same = data[:, : lay.values_offset] == expected
     if not (same[:, :4].all() and same[:, 12:].all()):
         return None

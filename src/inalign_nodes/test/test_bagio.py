@@ -215,6 +215,40 @@ def test_mcap_chunks_read_directly_give_what_rosbags_yields(
     np.testing.assert_array_equal(np.concatenate([b.gyro_rad_s for b in fast]), truth["gyro"])
 
 
+def _blocks_growing(reader: ImuBagReader) -> list[ImuBlock]:
+    """The blocks, the block size raised after the first (as the replay does)."""
+    blocks = []
+    with reader:
+        for block in reader.blocks():
+            blocks.append(block)
+            reader.block_size = 300
+    return blocks
+
+
+@pytest.mark.parametrize("first_block", [250, 100])
+def test_chunked_blocks_follow_block_size_changes_and_drop_what_rosbags_drops(
+    tmp_path: Path, first_block: int
+) -> None:
+    # 1000 samples, each magnetometer message after its IMU message: with blocks of 100, 300,
+    # 300, 300 the last block is full and the last magnetometer message belongs to no block.
+    path = tmp_path / "bag"
+    _write_bag(path, 1000, "mcap", mag_every=1)
+    fast_reader = ImuBagReader(path, block_size=first_block)
+    assert fast_reader._mcap_storages() is not None
+    generic_reader = ImuBagReader(path, block_size=first_block)
+    generic_reader._mcap_storages = lambda: None  # type: ignore[method-assign]
+    fast = _blocks_growing(fast_reader)
+    generic = _blocks_growing(generic_reader)
+    assert vars(fast_reader.counts) == vars(generic_reader.counts)
+    assert [len(b) for b in fast] == [len(b) for b in generic]
+    assert len(fast[0]) == first_block and len(fast[1]) == 300
+    for a, b in zip(fast, generic, strict=True):
+        for name in ("stamps", "gyro_rad_s", "accel_m_s2", "mag_t"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    # The last one comes after the last IMU message: in a block only if that one is not full.
+    assert fast_reader.counts.mag == (999 if first_block == 100 else 1000)
+
+
 def test_a_message_index_that_does_not_match_its_chunk_is_a_corrupt_recording(
     tmp_path: Path,
 ) -> None:
