@@ -287,10 +287,8 @@ class ImuBagReader:
         one size, else message by message."""
         lengths = np.concatenate([r.ends - r.starts for r in records])
         if np.all(lengths == lengths[0]):
-            offsets = np.arange(int(lengths[0]))
-            rows = np.concatenate(
-                [np.frombuffer(r.raw, dtype=np.uint8)[r.starts[:, None] + offsets] for r in records]
-            )
+            size = int(lengths[0])
+            rows = np.concatenate([_rows(r.raw, r.starts, size) for r in records])
             fast = cdr.decode_rows(msgtype, rows)
             if fast is not None:
                 stamps, values, frame_id = fast
@@ -438,7 +436,7 @@ def _mcap_chunks(
             raise ReaderError("message index points outside its chunk")
         # The records must be where the index says: a message record of that channel, whose
         # data ends inside the chunk.
-        fields = buf[offsets[:, None] + np.arange(_MESSAGE_HEADER)[None, :]]
+        fields = _rows(raw, offsets, _MESSAGE_HEADER)
         lengths = fields[:, 1:9].copy().view("<u8")[:, 0].astype(np.int64)
         found = fields[:, 9:11].copy().view("<u2")[:, 0]
         logged = fields[:, 15:23].copy().view("<u8")[:, 0]
@@ -457,6 +455,12 @@ def _mcap_chunks(
 
 
 _NO_COUNTS = np.empty(0, dtype=np.int64)
+
+
+def _rows(raw: bytes, starts: npt.NDArray[np.int64], size: int) -> npt.NDArray[np.uint8]:
+    """``raw[start : start + size]`` for each start, as the rows of one (N, size) array."""
+    windows = np.lib.stride_tricks.sliding_window_view(np.frombuffer(raw, dtype=np.uint8), size)
+    return windows[starts]
 
 
 @dataclass
@@ -556,7 +560,7 @@ def _write_mcap_block(
         for cid, written in Counter(channels[first : last + 1]).items():
             storage.channel_stats[cid] += written
             writer.counts[cid] += written
-        chunk.bio.write(flat[starts[first] : ends[last]].tobytes())
+        chunk.bio.write(flat[starts[first] : ends[last]].data)
         if chunk.bio.tell() > _CHUNK_LIMIT:
             _close_mcap_chunk(storage)
         first = last + 1
