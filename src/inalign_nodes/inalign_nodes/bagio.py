@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 import struct
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -533,44 +533,84 @@ def _write_mcap_block(
     per_sample = np.cumsum([0, *sizes])
     starts = (np.arange(n)[:, None] * per_sample[-1] + per_sample[None, :-1]).reshape(-1)
     ends = starts + np.tile(sizes, n)
-    channels = [cid for cid, _ in blocks] * n
-    stamps = np.repeat(stamps_ns, len(blocks)).tolist()
+    width = len(blocks)
+    channel_ids = [cid for cid, _ in blocks]
+    stamps = np.repeat(stamps_ns, width).astype(np.uint64)
     first = 0
-    total = len(channels)
+    total = n * width
     while first < total:
         chunk = storage.chunk
         base = chunk.bio.tell()
         # rosbags writes a message, then closes the chunk if it has grown past the limit.
         over = np.flatnonzero(base + ends[first:] - starts[first] > _CHUNK_LIMIT)
         last = first + (int(over[0]) if over.size else total - first - 1)
-        offsets = (base + starts[first : last + 1] - starts[first]).tolist()
-        msgs = chunk.msgs
+        offsets = (base + starts[first : last + 1] - starts[first]).astype(np.uint64)
+        msgs: dict[int, Any] = chunk.msgs
         part = stamps[first : last + 1]
-        width = len(blocks)
         # Message m is of channel m % width: each channel's messages are every width-th.
+        written: dict[int, int] = {}
         for j in range(min(width, last + 1 - first)):
-            msgs[channels[first + j]].extend(zip(part[j::width], offsets[j::width], strict=True))
-        low, high = min(stamps[first : last + 1]), max(stamps[first : last + 1])
+            cid = channel_ids[(first + j) % width]
+            entries = msgs[cid]
+            if not isinstance(entries, _MessageIndex):
+                msgs[cid] = entries = _MessageIndex(entries)
+            entries.add(part[j::width], offsets[j::width])
+            written[cid] = len(part[j::width])
+        low, high = int(part.min()), int(part.max())
         chunk.message_start_time = min(low, chunk.message_start_time)
         chunk.message_end_time = max(high, chunk.message_end_time)
         storage.message_start_time = min(low, storage.message_start_time)
         storage.message_end_time = max(high, storage.message_end_time)
         writer.min_timestamp = min(low, writer.min_timestamp)
         writer.max_timestamp = max(high, writer.max_timestamp)
-        for cid, written in Counter(channels[first : last + 1]).items():
-            storage.channel_stats[cid] += written
-            writer.counts[cid] += written
+        for cid, count in written.items():
+            storage.channel_stats[cid] += count
+            writer.counts[cid] += count
         chunk.bio.write(flat[starts[first] : ends[last]].data)
         if chunk.bio.tell() > _CHUNK_LIMIT:
             _close_mcap_chunk(storage)
         first = last + 1
 
 
+class _MessageIndex:
+    """A chunk's message index entries (log time, offset) of one channel, kept as arrays.
+
+    Stands in for the list of tuples rosbags keeps (its writer appends tuples, its
+    ``close_chunk`` takes ``len`` and iterates pairs); the block writer adds arrays, and
+    :func:`_close_mcap_chunk` packs them without a tuple per message.
+    """
+
+    def __init__(self, entries: list[tuple[int, int]]) -> None:
+        self._parts: list[npt.NDArray[np.uint64]] = []
+        self._count = 0
+        for entry in entries:
+            self.append(entry)
+
+    def add(self, times: npt.NDArray[np.uint64], offsets: npt.NDArray[np.uint64]) -> None:
+        self._parts.append(np.column_stack([times, offsets]))
+        self._count += times.shape[0]
+
+    def append(self, entry: tuple[int, int]) -> None:
+        self._parts.append(np.array([entry], dtype=np.uint64))
+        self._count += 1
+
+    def table(self) -> npt.NDArray[np.uint64]:
+        """(N, 2) log times and offsets, in the order they were added."""
+        return np.concatenate(self._parts) if self._parts else np.empty((0, 2), np.uint64)
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        return iter([(int(t), int(o)) for t, o in self.table().tolist()])
+
+
 def _close_mcap_chunk(storage: storage_mcap.McapWriter) -> None:
     """rosbags' ``McapWriter.close_chunk``, with each message index packed in one go."""
     chunk = storage.chunk
     size = chunk.bio.tell()
-    compressed = storage.compressor(chunk.bio.getvalue())
+    data = chunk.bio.getbuffer()  # no copy of the chunk's bytes (the compressors take buffers)
+    compressed = storage.compressor(data)  # type: ignore[arg-type]
     name = storage.compression.encode()
     head = struct.pack("<QQQI", chunk.message_start_time, chunk.message_end_time, size, 0)
     body = head + struct.pack("<I", len(name)) + name + struct.pack("<Q", len(compressed))
@@ -578,11 +618,17 @@ def _close_mcap_chunk(storage: storage_mcap.McapWriter) -> None:
     chunk_start = bio.tell()
     bio.write(struct.pack("<BQ", 0x06, len(body) + len(compressed)) + body)
     bio.write(compressed)
+    compressed_size = len(compressed)
+    del compressed
+    data.release()
     chunk_end = bio.tell()
     offsets: list[tuple[int, int]] = []
     for cid, msgs in chunk.msgs.items():
         offsets.append((cid, bio.tell()))
-        index = np.array(msgs, dtype="<u8").reshape(-1, 2).tobytes()
+        if isinstance(msgs, _MessageIndex):
+            index = msgs.table().astype("<u8").tobytes()
+        else:
+            index = np.array(msgs, dtype="<u8").reshape(-1, 2).tobytes()
         bio.write(struct.pack("<BQHI", _MESSAGE_INDEX_OP, 6 + len(index), cid, len(index)))
         bio.write(index)
     rec = BytesIO()
@@ -600,7 +646,7 @@ def _close_mcap_chunk(storage: storage_mcap.McapWriter) -> None:
         rec.write(struct.pack("<HQ", cid, offset))
     rec.write(struct.pack("<Q", bio.tell() - chunk_end))
     rec.write(struct.pack("<I", len(name)) + name)
-    rec.write(struct.pack("<QQ", len(compressed), size))
+    rec.write(struct.pack("<QQ", compressed_size, size))
     storage.chunks.append(rec)
     storage.chunk = storage_mcap.PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
 
