@@ -555,7 +555,7 @@ def _write_mcap_block(
             if not isinstance(entries, _MessageIndex):
                 msgs[cid] = entries = _MessageIndex(entries)
             entries.add(part[j::width], offsets[j::width])
-            written[cid] = len(part[j::width])
+            written[cid] = written.get(cid, 0) + len(part[j::width])
         low, high = int(part.min()), int(part.max())
         chunk.message_start_time = min(low, chunk.message_start_time)
         chunk.message_end_time = max(high, chunk.message_end_time)
