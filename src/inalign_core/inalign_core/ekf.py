@@ -24,10 +24,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
-import scipy.special
 
-from inalign_core import earth
+from inalign_core import chi2, earth
 from inalign_core.aiding import Measurement
 from inalign_core.error_model import (
     ACCEL_BIAS,
@@ -171,8 +169,8 @@ def feed_back(x: FloatArray, state: CorrectedState) -> None:
 
 
 def _chi2_ppf(probability: float, dof: int) -> float:
-    """Chi-square quantile, ``2 P^-1(dof / 2, p)`` (scipy.stats takes a second to import)."""
-    return 2.0 * float(scipy.special.gammaincinv(0.5 * dof, probability))
+    """Chi-square quantile (:func:`inalign_core.chi2.chi2_ppf`)."""
+    return chi2.chi2_ppf(probability, dof)
 
 
 def _spd_inverse(S: FloatArray, name: str) -> FloatArray:
@@ -204,6 +202,8 @@ def _spd_inverse(S: FloatArray, name: str) -> FloatArray:
         raise EkfError(
             f"measurement {name!r}: innovation covariance is not positive definite"
         ) from None
+    import scipy.linalg  # here: it takes a tenth of a second to import
+
     L_inv = scipy.linalg.solve_triangular(L, np.eye(m), lower=True, check_finite=False)
     return np.asarray(np.dot(L_inv.T, L_inv), dtype=np.float64)
 

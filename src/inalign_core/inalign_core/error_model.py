@@ -50,7 +50,6 @@ from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
-import scipy.linalg
 
 from inalign_core import earth
 from inalign_core.imu import NoiseModel
@@ -561,6 +560,8 @@ def van_loan(F: FloatArray, Qc: FloatArray, dt: float) -> tuple[FloatArray, Floa
     M[:n, :n] = -F
     M[:n, n:] = Qc
     M[n:, n:] = F.T
+    import scipy.linalg  # here: it takes a tenth of a second to import
+
     E = scipy.linalg.expm(M * dt)
     Phi = E[n:, n:].T
     Qd = Phi @ E[:n, n:]

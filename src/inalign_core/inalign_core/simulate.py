@@ -89,7 +89,6 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from scipy import special
 
 from inalign_core import earth
 from inalign_core.imu import STANDARD_GRAVITY_M_S2, Calibration, NoiseModel
@@ -116,6 +115,13 @@ class SimulationError(ValueError):
 
 # --------------------------------------------------------------------------------------------
 # Smooth profiles
+
+
+def _special() -> Any:
+    """scipy.special, imported at first use (a few tenths of a second)."""
+    from scipy import special
+
+    return special
 
 
 def _smoothstep(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -283,7 +289,7 @@ class _Pendulum:
         self.arm_m = arm_m
         self.k = math.sin(0.5 * amplitude_rad)
         self.omega0 = math.sqrt(gravity_m_s2 / arm_m)
-        self.period_s = 4.0 * float(special.ellipk(self.k**2)) / self.omega0
+        self.period_s = 4.0 * float(_special().ellipk(self.k**2)) / self.omega0
         self.pitch_amplitude_rad = pitch_amplitude_rad
         self.pitch_omega = 2.0 * (2.0 * math.pi / self.period_s)
         self.ramp_s = ramp_s
@@ -294,7 +300,7 @@ class _Pendulum:
         r, dr, ddr = _smoothstep(tau / self.ramp_s)
         dr = dr / self.ramp_s
         ddr = ddr / self.ramp_s**2
-        sn, cn, _, _ = special.ellipj(self.omega0 * tau, self.k**2)
+        sn, cn, _, _ = _special().ellipj(self.omega0 * tau, self.k**2)
         # Free swing Θ and its derivatives (sin(Θ/2) = k sn, cos(Θ/2) = dn).
         big = 2.0 * np.arcsin(self.k * sn)
         dbig = 2.0 * self.k * self.omega0 * cn

@@ -53,9 +53,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
-from scipy import special
 
-from inalign_core import filter_kernels, strapdown
+from inalign_core import chi2, filter_kernels, strapdown
 from inalign_core.imu import STANDARD_GRAVITY_M_S2, ImuSample, NoiseModel
 from inalign_core.types import FloatArray
 
@@ -246,9 +245,8 @@ def glrt_threshold(window: int, false_alarm: float) -> float:
         raise StaticDetectorError(f"window must be >= 2, got {window}")
     if not 0.0 < false_alarm < 1.0:
         raise StaticDetectorError(f"false_alarm must be in (0, 1), got {false_alarm}")
-    # The chi-square upper quantile through the regularised gamma function (scipy.stats
-    # itself takes about a second to import).
-    return 2.0 * float(special.gammainccinv(3 * window - 1, false_alarm)) / window
+    # 2 Q^-1(3w - 1, alpha) / w: the upper quantile of a chi-square of 6w - 2 dof, over w.
+    return chi2.chi2_isf(false_alarm, 6 * window - 2) / window
 
 
 @dataclass(frozen=True)
