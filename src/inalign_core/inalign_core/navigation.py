@@ -798,7 +798,7 @@ class Navigator:
         hold = self._hold_lla
         record = self._epoch_record
         state = [
-            *sd._s,
+            *sd.mechanization_state(),
             sd.stamp_s,
             *self._bg,
             *self._ba,
@@ -854,7 +854,7 @@ class Navigator:
         fk = filter_kernels
         v = ns.tolist()
         sd = self._strapdown
-        sd._s[:] = v[fk.NS_S : fk.NS_S + 22]
+        sd.set_mechanization_state(v[fk.NS_S : fk.NS_S + 22])
         sd.stamp_s = v[fk.NS_STAMP]
         c = fk.NS_CORR
         self._bg, self._ba = v[c : c + 3], v[c + 3 : c + 6]

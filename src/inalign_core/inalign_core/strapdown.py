@@ -293,6 +293,14 @@ class Strapdown:
         """``q(4), v_enu(3), lat, lon, h`` as 10 floats (a new list)."""
         return self._s[0:10]
 
+    def mechanization_state(self) -> list[float]:
+        """The 22 floats :func:`mechanize` works on (a new list), for a compiled caller."""
+        return self._s[:]
+
+    def set_mechanization_state(self, values: list[float]) -> None:
+        """Take back the 22 floats of :meth:`mechanization_state` after a compiled run."""
+        self._s[:] = values
+
     @property
     def state(self) -> NavState:
         """Current state as a :class:`NavState` (copies)."""

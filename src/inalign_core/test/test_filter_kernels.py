@@ -169,7 +169,7 @@ def test_the_compiled_batch_equals_the_compiled_epochs_bit_for_bit(
     for name in ("stamp_s", *OUTPUTS):
         np.testing.assert_array_equal(getattr(out_fast, name), getattr(out_ref, name), name)
     np.testing.assert_array_equal(fast.ekf.P, ref.ekf.P)
-    assert fast._strapdown._s == ref._strapdown._s
+    assert fast._strapdown.mechanization_state() == ref._strapdown.mechanization_state()
     assert (fast._bg, fast._ba, fast._prev) == (ref._bg, ref._ba, ref._prev)
 
 
