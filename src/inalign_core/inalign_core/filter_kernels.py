@@ -101,19 +101,22 @@ def _predict(P: FloatArray, F: FloatArray, Qc: FloatArray, T: float, order: int)
     Phi = G[0] + G[1]
     for k in range(2, order + 1):
         Phi += G[k]
-    GQ = np.empty((order + 1, n, n))
+    # H_j = Qc G_j^T = (G_j Qc)^T: the noise density, symmetric and mostly zero, on the
+    # left, where _matmul skips its zeros (the same products, summed in the same order).
+    H = np.empty((order + 1, n, n))
     for j in range(order + 1):
-        _matmul(G[j], Qc, GQ[j])
+        _matmul(Qc, G[j].T, H[j])
     Qd = np.zeros((n, n))
-    B = np.empty((n, n))
+    Bt = np.empty((n, n))
     C = np.empty((n, n))
     for k in range(order + 1):
-        # B_k = sum_j GQ_j / (j + k + 1); Qd += B_k G_k^T = (G_k B_k^T)^T.
-        B[:, :] = 0.0
+        # B_k^T = sum_j H_j / (j + k + 1); Qd gets G_k B_k^T, the transpose of B_k G_k^T
+        # (Qd is symmetrised below).
+        Bt[:, :] = 0.0
         for j in range(order + 1):
-            B += GQ[j] * (1.0 / (j + k + 1))
-        _matmul(G[k], B.T, C)
-        Qd += C.T
+            Bt += H[j] * (1.0 / (j + k + 1))
+        _matmul(G[k], Bt, C)
+        Qd += C
     X = np.empty((n, n))
     _matmul(Phi, P, X)
     # (Phi X^T) = (X Phi^T)^T; symmetrised below.
