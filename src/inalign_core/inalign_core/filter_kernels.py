@@ -529,19 +529,21 @@ def covariance_series(F: FloatArray, P: FloatArray, Qc: FloatArray, out: FloatAr
     BP = np.empty((12, n))
     _matmul(A12, P, AP)
     _matmul(B12, P, BP)
-    APAt = np.empty((12, 12))
-    BPAt = np.empty((12, 12))
-    BPBt = np.empty((12, 12))
-    _matmul(AP, A12.T, APAt)
-    _matmul(BP, A12.T, BPAt)
-    _matmul(BP, B12.T, BPBt)
+    # X Y^T as the transpose of Y X^T: the sparse factor (rows of F) on the left, where
+    # _matmul skips its zeros (the same products, summed in the same order).
+    AAPt = np.empty((12, 12))
+    ABPt = np.empty((12, 12))
+    BBPt = np.empty((12, 12))
+    _matmul(A12, AP.T, AAPt)
+    _matmul(A12, BP.T, ABPt)
+    _matmul(B12, BP.T, BBPt)
     for i in range(12):
         for j in range(12):
             k = 12 * i + j
             out[0, k] = AP[i, j] + AP[j, i] + Qc[i, j]
-            out[1, k] = BP[i, j] + BP[j, i] + APAt[i, j]
-            out[2, k] = BPAt[i, j] + BPAt[j, i]
-            out[3, k] = BPBt[i, j]
+            out[1, k] = BP[i, j] + BP[j, i] + AAPt[j, i]
+            out[2, k] = ABPt[j, i] + ABPt[i, j]
+            out[3, k] = BBPt[j, i]
 
 
 # Columns of :func:`outputs`' ``out``: position (3), body velocity (3), body rate (3), pose
