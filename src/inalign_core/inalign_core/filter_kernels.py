@@ -976,55 +976,48 @@ def navigate(
                 if run_len:
                     sd_mechanize(s, run, 0, run_len, states, slot - run_len, hold_height, corr, acc)
                     run_len = 0
-                while emitted < slot:
-                    _emit(
-                        emitted,
-                        inp,
-                        index,
-                        states,
-                        rec_P,
-                        series,
-                        ns,
-                        rec_F,
-                        rec_Qc,
-                        frame,
-                        out,
-                        work,
-                    )
-                    emitted += 1
+                emitted = _emit(
+                    emitted,
+                    slot,
+                    inp,
+                    index,
+                    states,
+                    rec_P,
+                    series,
+                    ns,
+                    rec_F,
+                    rec_Qc,
+                    frame,
+                    out,
+                    work,
+                )
                 if gap:
                     counts[C_GAPS] += 1
-                    ok, P, F, Qc = _epoch(
-                        ns[NS_ACC_DT] + dt,
-                        False,
-                        False,
-                        tk,
-                        ns,
-                        s,
-                        acc,
-                        P,
-                        qc_const,
-                        params,
-                        base_flags,
-                        C_prev,
-                        counts,
-                    )
+                    # Over the gap, as moving, without the magnetometer, ending at this sample.
+                    T, at_rest, with_mag, stamp = ns[NS_ACC_DT] + dt, False, False, tk
                 else:
-                    ok, P, F, Qc = _epoch(
+                    # The interval so far, ending at the previous sample.
+                    T, at_rest, with_mag, stamp = (
                         ns[NS_ACC_DT],
                         ns[NS_LAST_STATIC] != 0.0,
                         True,
                         ns[NS_PREV],
-                        ns,
-                        s,
-                        acc,
-                        P,
-                        qc_const,
-                        params,
-                        base_flags,
-                        C_prev,
-                        counts,
                     )
+                ok, P, F, Qc = _epoch(
+                    T,
+                    at_rest,
+                    with_mag,
+                    stamp,
+                    ns,
+                    s,
+                    acc,
+                    P,
+                    qc_const,
+                    params,
+                    base_flags,
+                    C_prev,
+                    counts,
+                )
                 rec_P, rec_F, rec_Qc = P, F, Qc
                 _corrections(ns, corr)
                 if not ok:
@@ -1073,11 +1066,21 @@ def navigate(
             run_len = 0
             # The samples before this one hold the last epoch's covariance; this one gets
             # the new epoch's, and its state after the epoch's feedback.
-            while emitted < slot - 1:
-                _emit(
-                    emitted, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work
-                )
-                emitted += 1
+            emitted = _emit(
+                emitted,
+                slot - 1,
+                inp,
+                index,
+                states,
+                rec_P,
+                series,
+                ns,
+                rec_F,
+                rec_Qc,
+                frame,
+                out,
+                work,
+            )
             ok, P, F, Qc = _epoch(
                 ns[NS_ACC_DT],
                 inp[k, IN_STATIC] != 0.0,
@@ -1101,16 +1104,26 @@ def navigate(
             for i in range(10):
                 states[10 * (slot - 1) + i] = s[i]
         if run_len == 0:
-            while emitted < slot:
-                _emit(
-                    emitted, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work
-                )
-                emitted += 1
+            emitted = _emit(
+                emitted,
+                slot,
+                inp,
+                index,
+                states,
+                rec_P,
+                series,
+                ns,
+                rec_F,
+                rec_Qc,
+                frame,
+                out,
+                work,
+            )
     if run_len:
         sd_mechanize(s, run, 0, run_len, states, slot - run_len, hold_height, corr, acc)
-    while emitted < slot:
-        _emit(emitted, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work)
-        emitted += 1
+    emitted = _emit(
+        emitted, slot, inp, index, states, rec_P, series, ns, rec_F, rec_Qc, frame, out, work
+    )
     counts[C_SAMPLES] += slot
     for i in range(22):
         ns[NS_S + i] = s[i]
@@ -1123,7 +1136,8 @@ def navigate(
 
 
 def _emit(
-    r: int,
+    first: int,
+    last: int,
     inp: FloatArray,
     index: IntArray,
     states: FloatArray,
@@ -1135,28 +1149,31 @@ def _emit(
     frame: FloatArray,
     out: FloatArray,
     work: FloatArray,
-) -> None:
-    """Output ``r`` of :func:`navigate` (its state and :func:`_output_row`) with the last
-    epoch's record; that epoch's covariance series is computed at its first later sample."""
-    k = index[r]
-    tau = inp[k, IN_T] - ns[NS_REC + 7]
-    if tau > 0.0 and ns[NS_SERIES_OK] == 0.0:
-        covariance_series(rec_F, rec_P, rec_Qc, series)
-        ns[NS_SERIES_OK] = 1.0
-    row = out[r]
-    for i in range(10):
-        row[i] = states[10 * r + i]
-    _output_row(
-        row[0:10],
-        inp[k, IN_GYRO : IN_GYRO + 3],
-        tau,
-        rec_P,
-        series,
-        ns[NS_REC : NS_REC + 7],
-        frame,
-        row[10:],
-        work,
-    )
+) -> int:
+    """Outputs ``first ... last - 1`` of :func:`navigate` (their states and
+    :func:`_output_row`) with the last epoch's record, whose covariance series is computed at
+    its first later sample; returns ``last``."""
+    for r in range(first, last):
+        k = index[r]
+        tau = inp[k, IN_T] - ns[NS_REC + 7]
+        if tau > 0.0 and ns[NS_SERIES_OK] == 0.0:
+            covariance_series(rec_F, rec_P, rec_Qc, series)
+            ns[NS_SERIES_OK] = 1.0
+        row = out[r]
+        for i in range(10):
+            row[i] = states[10 * r + i]
+        _output_row(
+            row[0:10],
+            inp[k, IN_GYRO : IN_GYRO + 3],
+            tau,
+            rec_P,
+            series,
+            ns[NS_REC : NS_REC + 7],
+            frame,
+            row[10:],
+            work,
+        )
+    return last
 
 
 def glrt_windows(gyro: FloatArray, accel: FloatArray, config: FloatArray, out: FloatArray) -> None:

@@ -24,6 +24,16 @@ OUTPUTS = (
 )
 
 
+# Navigator configurations both codes are compared in: the IMU-rate filter, 10 Hz while
+# moving with declination, scale-factor states with position hold and a ZARU floor.
+CONFIGS = [
+    nav.NavConfig(),
+    nav.NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0, declination_rad=0.1),
+    nav.NavConfig(scale_factors=True, position_hold_when_static=True, zaru_sigma_floor_rad_s=1e-4),
+]
+CONFIG_IDS = ["imu-rate", "moving-10hz", "scale-factors-hold"]
+
+
 @pytest.fixture(scope="module")
 def record() -> tuple[FloatArray, ...]:
     """20 s of noisy gx2 data: 8 s at rest, then a pendulum swing (a wrong rest flag inside)."""
@@ -65,17 +75,7 @@ def _navigator(record: tuple[FloatArray, ...], config: nav.NavConfig, code: str)
     return nav.Navigator(init, noise, config)
 
 
-@pytest.mark.parametrize(
-    "config",
-    [
-        nav.NavConfig(),
-        nav.NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0, declination_rad=0.1),
-        nav.NavConfig(
-            scale_factors=True, position_hold_when_static=True, zaru_sigma_floor_rad_s=1e-4
-        ),
-    ],
-    ids=["imu-rate", "moving-10hz", "scale-factors-hold"],
-)
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_compiled_epochs_and_outputs_equal_the_numpy_code(
     record: tuple[FloatArray, ...], config: nav.NavConfig, compiled: None
 ) -> None:
@@ -120,16 +120,12 @@ def _troubled(record: tuple[FloatArray, ...]) -> tuple[FloatArray, ...]:
 @pytest.mark.parametrize(
     "config",
     [
-        nav.NavConfig(),
-        nav.NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0, declination_rad=0.1),
-        nav.NavConfig(
-            scale_factors=True, position_hold_when_static=True, zaru_sigma_floor_rad_s=1e-4
-        ),
+        *CONFIGS,
         # Rest epochs every other sample: the samples after a change between rest and
         # motion hold the covariance of the epoch that change closed.
         nav.NavConfig(filter_rate_hz=50.0, moving_filter_rate_hz=10.0, mag_rate_hz=2.0),
     ],
-    ids=["imu-rate", "moving-10hz", "scale-factors-hold", "rest-50hz"],
+    ids=[*CONFIG_IDS, "rest-50hz"],
 )
 def test_the_compiled_batch_equals_the_compiled_epochs_bit_for_bit(
     record: tuple[FloatArray, ...],
