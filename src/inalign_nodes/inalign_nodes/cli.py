@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import shutil
 import sys
@@ -96,6 +97,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one `inalign` command; user errors end in one line on stderr and exit status 1."""
+    try:
+        return _main(argv)
+    finally:
+        if argv is None:
+            # The program ends here and the system takes back its memory: the collector
+            # need not walk every object at exit (numba's alone take a quarter of a second).
+            gc.freeze()
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     errors = user_errors()

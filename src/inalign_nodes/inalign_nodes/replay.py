@@ -14,6 +14,10 @@ import json
 import math
 import sys
 import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -23,10 +27,11 @@ from inalign_core import error_model as em
 from inalign_core import filter_kernels, strapdown
 from inalign_core.alignment import Aligner, AlignmentResult
 from inalign_core.imu import Calibration
+from inalign_core.navigation import NavOutput
 from inalign_core.pipeline import NavigationSession
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
-from inalign_nodes.bagio import BagWriter, ImuBagReader
+from inalign_nodes.bagio import BagWriter, ImuBagReader, ImuBlock
 from inalign_nodes.cdr import IMU_TYPE, ODOMETRY_TYPE
 from inalign_nodes.cli import EXIT_ALIGNMENT_FAILED, CliError, output_path
 from inalign_nodes.conversions import (
@@ -45,6 +50,8 @@ POSE_COV_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 # Blocks this short while aligning give OUT/filter.npz one sample of the filter per block.
 ALIGNMENT_BLOCK = 100
 NAVIGATION_BLOCK = 8192
+# Blocks read ahead of the Navigator, and outputs waiting to be written, at most.
+BLOCKS_AHEAD = 2
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -160,21 +167,91 @@ class Replay:
         f: FloatArray,
         m: FloatArray,
     ) -> None:
+        """Navigate over samples and write what the strapdown node would publish."""
+        job = self.process(t, w, f, m)
+        if job is not None:
+            self.write(writer, job)
+
+    def process(
+        self, t: FloatArray, w: FloatArray, f: FloatArray, m: FloatArray
+    ) -> _Outputs | None:
+        """The session's outputs over samples, with what writing them needs of the
+        session's state now (None if there are none)."""
         session = self.session
         assert session is not None
         if t.shape[0] == 0:
-            return
+            return None
         out = session.process(t, w, f, m)
         if len(out) == 0:
-            return
-        odom = odometry_rows(out, self.q_base_imu)
+            return None
         imu = navigation_imu_rows(out, session, t, f, self.aligner.rate_hz)
+        return _Outputs(out, imu, self.frame_id)
+
+    def write(self, writer: BagWriter, job: _Outputs) -> None:
+        """Encode and write one block of outputs (needs nothing the session changes)."""
+        out = job.out
+        odom = odometry_rows(out, self.q_base_imu)
         odom_block = cdr.encode(
             cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
         )
-        imu_block = cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), out.stamp_s, imu)
-        writer.write_block(out.stamp_s, [(ODOMETRY_TOPIC, odom_block), (IMU_DATA_TOPIC, imu_block)])
+        imu_block = cdr.encode(cdr.layout(IMU_TYPE, job.frame_id), out.stamp_s, job.imu_rows)
+        blocks = [(ODOMETRY_TOPIC, odom_block), (IMU_DATA_TOPIC, imu_block)]
+        try:
+            writer.write_block(out.stamp_s, blocks)
+        except OSError as error:  # a full disk, a removed directory
+            raise CliError(f"cannot write the output bag ({error.strerror or error})") from None
         self.odometry_messages += len(out)
+
+    def navigate_blocks(
+        self,
+        writer: BagWriter,
+        reader: ImuBagReader,
+        blocks: Iterator[ImuBlock],
+        progress: Progress,
+    ) -> None:
+        """Navigate over the rest of the bag's blocks, reading, navigating and writing in
+        three threads (the compiled Navigator runs without the interpreter lock), in order.
+
+        At most :data:`BLOCKS_AHEAD` blocks are read ahead of the Navigator and as many
+        outputs wait to be written, so memory does not grow with the bag.
+        """
+
+        def read() -> tuple[ImuBlock, str] | None:
+            block = next(blocks, None)
+            if block is None:
+                return None
+            ids = reader.counts.frame_ids
+            return block, sorted(ids)[0] if ids else self.frame_id
+
+        with (
+            ThreadPoolExecutor(1, "inalign-read") as reading,
+            ThreadPoolExecutor(1, "inalign-write") as writing,
+        ):
+            ahead = deque([reading.submit(read) for _ in range(BLOCKS_AHEAD)])
+            written: deque[Future[None]] = deque()
+            while (item := ahead.popleft().result()) is not None:
+                ahead.append(reading.submit(read))
+                block, self.frame_id = item
+                progress.update(float(block.stamps[-1]))
+                job = self.process(block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t)
+                if job is not None:
+                    written.append(writing.submit(self.write, writer, job))
+                while written and (len(written) > BLOCKS_AHEAD or written[0].done()):
+                    written.popleft().result()
+            for pending in written:
+                pending.result()
+            for block_ahead in ahead:
+                block_ahead.result()
+
+
+@dataclass(frozen=True)
+class _Outputs:
+    """One block of navigation outputs on its way to the bag: the outputs, the `imu/data`
+    rows (which take the session's accelerometer bias after the block) and the IMU frame."""
+
+    out: NavOutput
+    imu_rows: FloatArray
+    frame_id: str
 
 
 class FilterTrace:
@@ -261,30 +338,29 @@ def _run(args: argparse.Namespace) -> int:
             out_dir.mkdir()
             with replay.open_writer(out_dir / "bag", args.storage) as writer:
                 result: AlignmentResult | None = None
-                for block in reader.blocks():
+                blocks = reader.blocks()
+                for block in blocks:
                     if reader.counts.frame_ids:
                         replay.frame_id = sorted(reader.counts.frame_ids)[0]
                     progress.update(float(block.stamps[-1]))
-                    if result is None:
-                        result = replay.aligner.add(
-                            block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
-                        )
-                        trace.sample(replay.aligner)
-                        if result is not None:
-                            reader.block_size = NAVIGATION_BLOCK
-                        if result is not None and result.aligned:
-                            replay.start_navigation(result, writer)
-                            replay.navigate(writer, *replay.aligner.leftover())
-                    elif replay.session is not None:
-                        replay.navigate(
-                            writer, block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
-                        )
+                    result = replay.aligner.add(
+                        block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
+                    )
+                    trace.sample(replay.aligner)
+                    if result is not None:
+                        break
                 if result is None:
                     result = replay.aligner.finish()
                     trace.sample(replay.aligner)
-                    if result.aligned:
-                        replay.start_navigation(result, writer)
-                        replay.navigate(writer, *replay.aligner.leftover())
+                else:
+                    reader.block_size = NAVIGATION_BLOCK
+                if result.aligned:
+                    replay.start_navigation(result, writer)
+                    replay.navigate(writer, *replay.aligner.leftover())
+                    replay.navigate_blocks(writer, reader, blocks, progress)
+                else:
+                    for block in blocks:  # the rest is read for its counts (alignment.json)
+                        progress.update(float(block.stamps[-1]))
                 progress.close()
                 if reader.counts.imu == 0:
                     raise CliError(f"{args.bag}: topic {args.imu_topic} has no messages")

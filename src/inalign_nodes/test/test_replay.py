@@ -228,3 +228,83 @@ def test_a_long_bag_runs_compiled_with_the_numbers_of_the_numpy_code(
     assert odometry[0].shape == odometry[1].shape and odometry[0].shape[0] > 700
     # Positions are differences of ECEF coordinates: 1e-9 m is their last bit.
     np.testing.assert_allclose(odometry[1], odometry[0], rtol=1e-8, atol=1e-8)
+
+
+def _sequential_navigation(self, writer, reader, blocks, progress) -> None:  # type: ignore[no-untyped-def]
+    """`Replay.navigate_blocks` in one thread: each block read, navigated and written."""
+    for block in blocks:
+        if reader.counts.frame_ids:
+            self.frame_id = sorted(reader.counts.frame_ids)[0]
+        self.navigate(writer, block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t)
+
+
+def test_navigation_in_three_threads_writes_what_one_thread_writes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from inalign_nodes import replay
+
+    sim = _sim(rest_s=12.0, swing_s=6.0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    params = str(_params(tmp_path))
+    # Many short blocks: the reader, the Navigator and the writer overlap all the way.
+    monkeypatch.setattr(replay, "NAVIGATION_BLOCK", 37)
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "threads"), "--params", params)
+    assert code == 0, err
+    monkeypatch.setattr(replay.Replay, "navigate_blocks", _sequential_navigation)
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "one"), "--params", params)
+    assert code == 0, err
+    doc = json.loads((tmp_path / "one" / "alignment.json").read_text())
+    assert doc["navigation"]["odometry_messages"] > 500
+    for name in ("alignment.json", "bag/metadata.yaml", "bag/bag.mcap"):
+        one = (tmp_path / "one" / name).read_bytes()
+        assert (tmp_path / "threads" / name).read_bytes() == one, name
+
+
+@pytest.mark.parametrize("where", ["read", "write"])
+def test_an_error_while_navigating_in_threads_is_one_line_exit_1_and_no_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, where: str
+) -> None:
+    import threading
+
+    from inalign_nodes import bagio, replay
+
+    sim = _sim(rest_s=12.0, swing_s=6.0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    monkeypatch.setattr(replay, "NAVIGATION_BLOCK", 37)
+    threads: list[str] = []
+    if where == "read":
+        blocks = bagio.ImuBagReader.blocks
+
+        def failing_blocks(self):  # type: ignore[no-untyped-def]
+            for block in blocks(self):
+                if self.block_size == 37:  # navigating
+                    threads.append(threading.current_thread().name)
+                    if len(threads) == 3:
+                        raise bagio.BagError("bag: corrupt or truncated recording (test)")
+                yield block
+
+        monkeypatch.setattr(bagio.ImuBagReader, "blocks", failing_blocks)
+        message = "corrupt or truncated recording"
+    else:
+        write_block = bagio.BagWriter.write_block
+
+        def failing_write(self, *args):  # type: ignore[no-untyped-def]
+            threads.append(threading.current_thread().name)
+            if len(threads) == 3:
+                raise OSError(28, "No space left on device")
+            return write_block(self, *args)
+
+        monkeypatch.setattr(bagio.BagWriter, "write_block", failing_write)
+        message = "cannot write the output bag \\(No space left on device\\)"
+    code, _, err = _replay(
+        capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(_params(tmp_path))
+    )
+    assert code == 1
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert re.search(message, lines[0]), lines[0]
+    assert not (tmp_path / "out").exists()
+    assert not list(tmp_path.glob(".out.partial-*"))
+    # The failing block was on its own thread, and nothing ran on after the error.
+    assert threads[-1].startswith(f"inalign-{where}"), threads
+    assert not [t for t in threading.enumerate() if t.name.startswith("inalign-")]
