@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 from collections.abc import Sequence
@@ -18,6 +17,7 @@ from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 from std_srvs.srv import Trigger
 
+from gx2_driver import messages as m
 from gx2_driver import protocol as p
 from gx2_driver.device import Gx2ConfigError, Gx2Device, Gx2Error, Gx2Event, Gx2Sample
 
@@ -46,15 +46,6 @@ def _descriptor(
             FloatingPointRange(from_value=low, to_value=high, step=0.0)
         ]
     return descriptor
-
-
-def _stamp(message: Imu | MagneticField, stamp_s: float) -> None:
-    sec = math.floor(stamp_s)
-    nanosec = round((stamp_s - sec) * 1e9)
-    if nanosec >= 1_000_000_000:
-        sec, nanosec = sec + 1, nanosec - 1_000_000_000
-    message.header.stamp.sec = int(sec)
-    message.header.stamp.nanosec = int(nanosec)
 
 
 class Gx2Node(Node):
@@ -158,6 +149,8 @@ class Gx2Node(Node):
             else None
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._imu_bytes = m.MessageBytes(self.frame_id, m.IMU_DOUBLES)
+        self._mag_bytes = m.MessageBytes(self.frame_id, m.MAG_DOUBLES)
         self._events_lock = threading.Lock()
         self._last_event = ""
         self._open_failures_logged = 0
@@ -199,50 +192,31 @@ class Gx2Node(Node):
     # ----------------------------------------------------------------- reader-thread side
 
     def _on_sample(self, sample: Gx2Sample) -> None:
-        imu = Imu()
-        imu.header.frame_id = self.frame_id
-        _stamp(imu, sample.stamp)
-        a, w = sample.accel_m_s2, sample.gyro_rad_s
-        imu.linear_acceleration.x, imu.linear_acceleration.y, imu.linear_acceleration.z = (
-            float(a[0]),
-            float(a[1]),
-            float(a[2]),
-        )
-        imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = (
-            float(w[0]),
-            float(w[1]),
-            float(w[2]),
-        )
+        # Serialised here (gx2_driver.messages) and published as bytes. Of the Imu fields
+        # only those the record gives are set; the orientation is (0, 0, 0, 1), a message's
+        # default, with covariance -1 (REP-145: none in imu/data_raw).
+        values = [0.0] * m.IMU_DOUBLES
+        values[m.IMU_ORIENTATION + 3] = 1.0
+        values[m.IMU_ORIENTATION_COV] = -1.0
+        values[m.IMU_GYRO : m.IMU_GYRO + 3] = sample.gyro_rad_s.tolist()
+        values[m.IMU_ACCEL : m.IMU_ACCEL + 3] = sample.accel_m_s2.tolist()
         for i in (0, 4, 8):
-            imu.linear_acceleration_covariance[i] = self._accel_var
-            imu.angular_velocity_covariance[i] = self._gyro_var
-        imu.orientation_covariance[0] = -1.0  # REP-145: no orientation in imu/data_raw
-        self.pub_raw.publish(imu)
+            values[m.IMU_GYRO_COV + i] = self._gyro_var
+            values[m.IMU_ACCEL_COV + i] = self._accel_var
+        self.pub_raw.publish(self._imu_bytes(sample.stamp, values))
         if sample.mag_t is not None and not sample.mag_invalid:
-            mag = MagneticField()
-            mag.header = imu.header
-            m = sample.mag_t
-            mag.magnetic_field.x, mag.magnetic_field.y, mag.magnetic_field.z = (
-                float(m[0]),
-                float(m[1]),
-                float(m[2]),
-            )
+            field = [0.0] * m.MAG_DOUBLES
+            field[0:3] = sample.mag_t.tolist()
             for i in (0, 4, 8):
-                mag.magnetic_field_covariance[i] = self._mag_var
-            self.pub_mag.publish(mag)
+                field[3 + i] = self._mag_var
+            self.pub_mag.publish(self._mag_bytes(sample.stamp, field))
         if self.pub_data is not None and sample.orientation is not None:
-            q = sample.orientation
-            data = Imu()
-            data.header = imu.header
-            data.angular_velocity = imu.angular_velocity
-            data.angular_velocity_covariance = imu.angular_velocity_covariance
-            data.linear_acceleration = imu.linear_acceleration
-            data.linear_acceleration_covariance = imu.linear_acceleration_covariance
-            data.orientation.w, data.orientation.x = float(q[0]), float(q[1])
-            data.orientation.y, data.orientation.z = float(q[2]), float(q[3])
+            w, x, y, z = sample.orientation.tolist()
+            values[m.IMU_ORIENTATION : m.IMU_ORIENTATION + 4] = x, y, z, w
+            values[m.IMU_ORIENTATION_COV] = 0.0
             for i in (0, 4, 8):
-                data.orientation_covariance[i] = self._orientation_var
-            self.pub_data.publish(data)
+                values[m.IMU_ORIENTATION_COV + i] = self._orientation_var
+            self.pub_data.publish(self._imu_bytes(sample.stamp, values))
 
     def _on_event(self, event: Gx2Event) -> None:
         with self._events_lock:
