@@ -613,12 +613,12 @@ def _output_row(
     JP = work[207:261].reshape((6, 9))
     pose = out[OUT_POSE : OUT_POSE + 36].reshape((6, 6))
     twist = out[OUT_TWIST : OUT_TWIST + 36].reshape((6, 6))
+    # The covariance at the sample, P + tau S1 + tau^2 S2 + tau^3 S3 (Horner), on and above
+    # the diagonal and mirrored: P and the series are symmetric.
     for i in range(12):
-        for j in range(12):
-            Po[i, j] = P[i, j]
-    if tau > 0.0:
-        for i in range(12):
-            for j in range(12):
+        for j in range(i, 12):
+            value = P[i, j]
+            if tau > 0.0:
                 k = 12 * i + j
                 g = series[3, k] * tau
                 g += series[2, k]
@@ -627,14 +627,17 @@ def _output_row(
                 g *= tau
                 g += series[0, k]
                 g *= tau
-                Po[i, j] += g
+                value += g
+            Po[i, j] = value
+            Po[j, i] = value
     for i in range(6):
         for j in range(6):
             pose[i, j] = Po[pose_index[i], pose_index[j]]
     _dcm(state, C)
     ve, vn, vu = state[4], state[5], state[6]
     lat, lon, h = state[7], state[8], state[9]
-    # Twist error: J = [[C_bn, -C_bn [v x], 0], [0, 0, I]] over (dv, phi, dbg).
+    # Twist error: J = [[C_bn, -C_bn [v x], 0], [0, 0, I]] over (dv, phi, dbg); J P J^T with
+    # the zeros and the identity block of J left out.
     for i in range(3):
         c0, c1, c2 = C[0, i], C[1, i], C[2, i]
         J[i, 0] = c0
@@ -643,19 +646,20 @@ def _output_row(
         J[i, 3] = -(c1 * vu - c2 * vn)
         J[i, 4] = -(c2 * ve - c0 * vu)
         J[i, 5] = -(c0 * vn - c1 * ve)
-        J[3 + i, 6 + i] = 1.0
-    for i in range(6):
+    for i in range(3):
         for j in range(9):
             acc = 0.0
-            for k in range(9):
+            for k in range(6):
                 acc += J[i, k] * Po[3 + k, 3 + j]
             JP[i, j] = acc
+            JP[3 + i, j] = Po[9 + i, 3 + j]
     for i in range(6):
-        for j in range(6):
+        for j in range(3):
             acc = 0.0
-            for k in range(9):
+            for k in range(6):
                 acc += JP[i, k] * J[j, k]
             twist[i, j] = acc
+            twist[i, 3 + j] = JP[i, 6 + j]
     for i in range(3):
         twist[3 + i, 3 + i] += gyro_white_var[i] / epoch[6]
     for i in range(6):
