@@ -49,7 +49,7 @@ from rosbags.rosbag2 import (
     WriterError,
     storage_mcap,
 )
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from inalign_core.types import FloatArray
@@ -64,11 +64,56 @@ _TYPESTORE: Typestore | None = None
 
 
 def typestore() -> Typestore:
-    """The ROS 2 Jazzy message types (built once)."""
+    """The ROS 2 Jazzy message types (built once: about 0.2 s)."""
     global _TYPESTORE
     if _TYPESTORE is None:
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
+
+
+# The ROS 2 definitions of the messages inalign writes and of the types they contain, as
+# .msg text: a store of these is built in milliseconds (:func:`written_typestore`).
+WRITTEN_DEFINITIONS = {
+    "builtin_interfaces/msg/Time": "int32 sec\nuint32 nanosec",
+    "std_msgs/msg/Header": "builtin_interfaces/Time stamp\nstring frame_id",
+    "geometry_msgs/msg/Point": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/msg/Vector3": "float64 x\nfloat64 y\nfloat64 z",
+    "geometry_msgs/msg/Quaternion": "float64 x\nfloat64 y\nfloat64 z\nfloat64 w",
+    "geometry_msgs/msg/Pose": "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation",
+    "geometry_msgs/msg/PoseStamped": "std_msgs/Header header\ngeometry_msgs/Pose pose",
+    "geometry_msgs/msg/PoseWithCovariance": "geometry_msgs/Pose pose\nfloat64[36] covariance",
+    "geometry_msgs/msg/PoseWithCovarianceStamped": (
+        "std_msgs/Header header\ngeometry_msgs/PoseWithCovariance pose"
+    ),
+    "geometry_msgs/msg/Twist": "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular",
+    "geometry_msgs/msg/TwistWithCovariance": "geometry_msgs/Twist twist\nfloat64[36] covariance",
+    "sensor_msgs/msg/Imu": (
+        "std_msgs/Header header\n"
+        "geometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\n"
+        "geometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\n"
+        "geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance"
+    ),
+    "sensor_msgs/msg/MagneticField": (
+        "std_msgs/Header header\n"
+        "geometry_msgs/Vector3 magnetic_field\nfloat64[9] magnetic_field_covariance"
+    ),
+    "nav_msgs/msg/Odometry": (
+        "std_msgs/Header header\nstring child_frame_id\n"
+        "geometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist"
+    ),
+}
+_WRITTEN_TYPESTORE: Typestore | None = None
+
+
+def written_typestore() -> Typestore:
+    """The types of :data:`WRITTEN_DEFINITIONS` (the same as :func:`typestore`'s, tested)."""
+    global _WRITTEN_TYPESTORE
+    if _WRITTEN_TYPESTORE is None:
+        store = get_typestore(Stores.EMPTY)
+        for name, text in WRITTEN_DEFINITIONS.items():
+            store.register(get_types_from_msg(text, name))
+        _WRITTEN_TYPESTORE = store
+    return _WRITTEN_TYPESTORE
 
 
 class BagError(Exception):
@@ -107,6 +152,20 @@ class ReadCounts:
     frame_ids: set[str] = field(default_factory=set)
 
 
+def _open_reader(path: Path) -> AnyReader:
+    """An open AnyReader of a bag; the Jazzy types are built only for a bag that carries no
+    message definitions (rosbag2 stores them from Iron on)."""
+    reader = AnyReader([path])
+    try:
+        reader.open()
+    except AnyReaderError as error:
+        if "no type definitions" not in str(error):
+            raise
+        reader = AnyReader([path], default_typestore=typestore())
+        reader.open()
+    return reader
+
+
 class ImuBagReader:
     """Streams the IMU (and magnetometer) samples of a rosbag2 recording in blocks.
 
@@ -132,8 +191,7 @@ class ImuBagReader:
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
         try:
-            self._reader = AnyReader([self.path], default_typestore=typestore())
-            self._reader.open()
+            self._reader = _open_reader(self.path)
         except (AnyReaderError, ReaderError, OSError, ValueError, KeyError) as error:
             raise BagError(f"{self.path}: not a readable rosbag2 recording ({error})") from None
         topics = {c.topic: c.msgtype for c in self._reader.connections}
@@ -691,17 +749,17 @@ class BagWriter:
         self._writer = Writer(self.path, version=9, storage_plugin=plugins[storage])
         self._connections: dict[str, Connection] = {}
         self._writer.open()
-        self.types = typestore().types
-        self.typestore = typestore()
 
     def add_topic(self, topic: str, msgtype: str, latched: bool = False) -> None:
+        written = written_typestore()
+        store = written if msgtype in written.fielddefs else typestore()
         self._connections[topic] = self._writer.add_connection(
-            topic, msgtype, typestore=self.typestore, offered_qos_profiles=[_qos(latched)]
+            topic, msgtype, typestore=store, offered_qos_profiles=[_qos(latched)]
         )
 
     def write(self, topic: str, stamp_s: float, message: Any) -> None:
         connection = self._connections[topic]
-        raw = self.typestore.serialize_cdr(message, connection.msgtype)
+        raw = typestore().serialize_cdr(message, connection.msgtype)
         self._writer.write(connection, round(stamp_s * 1e9), raw)
 
     def write_raw(self, topic: str, stamp_s: float, raw: bytes) -> None:

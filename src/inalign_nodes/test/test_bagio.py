@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import shutil
+import sqlite3
 from pathlib import Path
 
 import numpy as np
 import pytest
-from rosbags.highlevel import AnyReader
+import yaml
+from rosbags.highlevel import AnyReader, AnyReaderError
 
-from inalign_nodes import cdr
+from inalign_nodes import bagio, cdr
 from inalign_nodes.bagio import (
     IMU_TYPE,
     MAG_TYPE,
@@ -307,3 +309,31 @@ def test_block_writes_store_the_same_bytes_as_message_by_message_writes(
     assert digests[0].keys() == digests[1].keys()
     for name in digests[0]:
         assert digests[0][name] == digests[1][name], name
+
+
+@pytest.mark.parametrize("msgtype", sorted(bagio.WRITTEN_DEFINITIONS))
+def test_the_written_types_are_the_jazzy_types(msgtype: str) -> None:
+    written, jazzy = bagio.written_typestore(), typestore()
+    assert written.fielddefs[msgtype] == jazzy.fielddefs[msgtype]
+    assert written.hash_rihs01(msgtype) == jazzy.hash_rihs01(msgtype)
+    assert written.generate_msgdef(msgtype) == jazzy.generate_msgdef(msgtype)
+
+
+def test_a_bag_without_message_definitions_is_read_with_the_jazzy_types(tmp_path: Path) -> None:
+    # rosbag2 before Iron stored no definitions: the reader falls back on the Jazzy store.
+    path = tmp_path / "bag"
+    truth = _write_bag(path, 300, "sqlite3")
+    metadata = path / "metadata.yaml"
+    info = yaml.safe_load(metadata.read_text())
+    for topic in info["rosbag2_bagfile_information"]["topics_with_message_count"]:
+        topic["topic_metadata"].pop("type_description_hash", None)
+    # The sqlite3 storage keeps the definitions in a table of its own: empty it.
+    db = next(path.glob("*.db3"))
+    with sqlite3.connect(db) as connection:
+        connection.execute("DELETE FROM message_definitions")
+    with pytest.raises(AnyReaderError, match="no type definitions"):
+        AnyReader([path]).open()
+    with ImuBagReader(path) as reader:
+        blocks = list(reader.blocks())
+    np.testing.assert_array_equal(np.concatenate([b.stamps for b in blocks]), truth["stamps"])
+    np.testing.assert_array_equal(np.concatenate([b.gyro_rad_s for b in blocks]), truth["gyro"])
