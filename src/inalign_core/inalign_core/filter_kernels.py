@@ -547,8 +547,21 @@ def covariance_series(F: FloatArray, P: FloatArray, Qc: FloatArray, out: FloatAr
 
 
 # Columns of :func:`outputs`' ``out``: position (3), body velocity (3), body rate (3), pose
-# covariance (36), twist covariance (36).
-OUT_POS, OUT_VEL_BODY, OUT_OMEGA_BODY, OUT_POSE, OUT_TWIST, OUT_SIZE = 0, 3, 6, 9, 45, 81
+# covariance (36), twist covariance (36), the accelerometer bias in effect (3).
+OUT_POS, OUT_VEL_BODY, OUT_OMEGA_BODY, OUT_POSE, OUT_TWIST, OUT_ACCEL_BIAS, OUT_SIZE = (
+    0,
+    3,
+    6,
+    9,
+    45,
+    81,
+    84,
+)
+# What the outputs take from a filter epoch (its record): gyro bias (3), gyro scale (3), the
+# sample interval, the accelerometer bias (3); the record in the Navigator's state ends with
+# the epoch's stamp.
+EPOCH_SIZE = 10
+REC_DT, REC_ACCEL_BIAS, REC_STAMP = 6, 7, 10
 
 
 def outputs(
@@ -564,9 +577,9 @@ def outputs(
 
     ``samples`` (N, 14): q, v, lat, lon, h after each sample, its gyro reading (3) and the
     seconds since its epoch; ``sel`` (N,) its epoch; per epoch ``P`` (K, n, n), ``series``
-    (K, 4, 144) (used where that time is positive), ``epochs`` (K, 7): gyro bias (3), gyro
-    scale (3), sample interval; ``frame`` (15,): white gyro variance (3), the ENU origin in
-    ECEF (3), ``c_ecef_enu`` (9, row-major).
+    (K, 4, 144) (used where that time is positive), ``epochs`` (K, :data:`EPOCH_SIZE`): gyro
+    bias (3), gyro scale (3), sample interval, accelerometer bias (3); ``frame`` (15,): white
+    gyro variance (3), the ENU origin in ECEF (3), ``c_ecef_enu`` (9, row-major).
     """
     work = _output_work()
     for r in range(samples.shape[0]):
@@ -602,7 +615,7 @@ def _output_row(
 ) -> None:
     """One sample's outputs (a row of :func:`outputs`): ``state`` q, v, lat, lon, h after it,
     ``gyro`` its reading, ``tau`` the seconds since its epoch, whose covariance ``P``,
-    ``series`` and gyro bias, scale and sample interval (``epoch``) hold at it."""
+    ``series`` and record (``epoch``, :data:`EPOCH_SIZE`) hold at it."""
     pose_index = (0, 1, 2, 6, 7, 8)
     gyro_white_var = frame[0:3]
     origin_ecef = frame[3:6]
@@ -661,7 +674,7 @@ def _output_row(
             twist[i, j] = acc
             twist[i, 3 + j] = JP[i, 6 + j]
     for i in range(3):
-        twist[3 + i, 3 + i] += gyro_white_var[i] / epoch[6]
+        twist[3 + i, 3 + i] += gyro_white_var[i] / epoch[REC_DT]
     for i in range(6):
         for j in range(i + 1, 6):
             avg = 0.5 * (twist[i, j] + twist[j, i])
@@ -685,6 +698,7 @@ def _output_row(
     d2 = (rn * (1.0 - _E2) + h) * sl - origin_ecef[2]
     for j in range(3):
         out[OUT_POS + j] = d0 * c_ecef_enu[0, j] + d1 * c_ecef_enu[1, j] + d2 * c_ecef_enu[2, j]
+        out[OUT_ACCEL_BIAS + j] = epoch[REC_ACCEL_BIAS + j]
 
 
 def _layout(*fields: tuple[str, int]) -> tuple[dict[str, int], int]:
@@ -703,7 +717,8 @@ def _layout(*fields: tuple[str, int]) -> tuple[dict[str, int], int]:
 # (stamp, gyro, accel), the last sample interval and static flag, the pending magnetometer
 # reading, the attitude at the last epoch (C, 9 row-major), whether the last epoch was at
 # rest, the held position, the stamp of the last magnetometer update, the gravity cache
-# (lat, h, g), the last epoch's record (gyro bias, gyro scale, sample interval, stamp),
+# (lat, h, g), the last epoch's record (gyro bias, gyro scale, sample interval, accelerometer
+# bias, stamp),
 # whether its covariance series is computed, the sample where the kernel stopped; then
 # what stays fixed over the call (the configuration).
 _NS, NS_SIZE = _layout(
@@ -724,7 +739,7 @@ _NS, NS_SIZE = _layout(
     ("has_hold", 1),
     ("last_mag", 1),
     ("g_cache", 3),
-    ("rec", 8),
+    ("rec", REC_STAMP + 1),
     ("series_ok", 1),
     ("stop", 1),
     ("start", 1),
@@ -886,8 +901,9 @@ def _epoch(
     for i in range(3):
         ns[rec + i] = ns[NS_CORR + i]
         ns[rec + 3 + i] = ns[NS_CORR + 6 + i]
-    ns[rec + 6] = ns[NS_LAST_DT] if ns[NS_LAST_DT] > 0.0 else ns[NS_PERIOD]
-    ns[rec + 7] = stamp
+        ns[rec + REC_ACCEL_BIAS + i] = ns[NS_CORR + 3 + i]
+    ns[rec + REC_DT] = ns[NS_LAST_DT] if ns[NS_LAST_DT] > 0.0 else ns[NS_PERIOD]
+    ns[rec + REC_STAMP] = stamp
     ns[NS_SERIES_OK] = 0.0
     return True, Pn, F, Qc
 
@@ -1159,7 +1175,7 @@ def _emit(
     its first later sample; returns ``last``."""
     for r in range(first, last):
         k = index[r]
-        tau = inp[k, IN_T] - ns[NS_REC + 7]
+        tau = inp[k, IN_T] - ns[NS_REC + REC_STAMP]
         if tau > 0.0 and ns[NS_SERIES_OK] == 0.0:
             covariance_series(rec_F, rec_P, rec_Qc, series)
             ns[NS_SERIES_OK] = 1.0
@@ -1172,7 +1188,7 @@ def _emit(
             tau,
             rec_P,
             series,
-            ns[NS_REC : NS_REC + 7],
+            ns[NS_REC : NS_REC + EPOCH_SIZE],
             frame,
             row[10:],
             work,
@@ -1292,7 +1308,7 @@ def warm_up() -> bool:
     kernels.covariance_series(np.zeros((n, n)), P, eye, series[0])
     samples = np.zeros((1, 14))
     samples[0, 0] = 1.0
-    epochs = np.ones((1, 7))
+    epochs = np.ones((1, EPOCH_SIZE))
     kernels.outputs(
         samples,
         np.zeros(1, dtype=np.int64),
@@ -1305,7 +1321,7 @@ def warm_up() -> bool:
     ns = np.zeros(NS_SIZE)
     ns[NS_S] = 1.0
     ns[NS_MAX_GAP] = ns[NS_REST_PERIOD] = ns[NS_MOVING_PERIOD] = ns[NS_PERIOD] = 0.01
-    ns[NS_REC + 6] = 0.01
+    ns[NS_REC + REC_DT] = 0.01
     inp = np.zeros((2, IN_SIZE))
     inp[1, IN_T] = 0.01
     kernels.navigate(

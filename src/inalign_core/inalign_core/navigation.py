@@ -69,6 +69,7 @@ class _Epoch(NamedTuple):
     stamp_s: float
     F: FloatArray  # (n, n) system matrix and (n, n) noise density of the epoch's step:
     Qc: FloatArray  # they carry P to the samples until the next epoch
+    accel_bias: list[float]
 
 
 class NavigationError(ValueError):
@@ -236,6 +237,9 @@ class NavOutput:
         in FLU, rad/s
     pose_cov : (N, 6, 6) covariance of [position ENU (m), phi angle ENU (rad)]
     twist_cov : (N, 6, 6) covariance of [vel_body (m/s), omega_body (rad/s)]
+    accel_bias_m_s2 : (N, 3) the accelerometer bias estimate in effect at each sample (that
+        of the last filter epoch at or before it), m/s²: the same whether the samples come
+        one by one or in blocks
     """
 
     stamp_s: FloatArray
@@ -246,6 +250,7 @@ class NavOutput:
     omega_body_rad_s: FloatArray
     pose_cov: FloatArray
     twist_cov: FloatArray
+    accel_bias_m_s2: FloatArray
 
     def __len__(self) -> int:
         return int(self.stamp_s.shape[0])
@@ -779,6 +784,7 @@ class Navigator:
             omega_body_rad_s=out[:, 10 + fk.OUT_OMEGA_BODY : 13 + fk.OUT_OMEGA_BODY],
             pose_cov=out[:, 10 + fk.OUT_POSE : 46 + fk.OUT_POSE].reshape(k, 6, 6),
             twist_cov=out[:, 10 + fk.OUT_TWIST : 46 + fk.OUT_TWIST].reshape(k, 6, 6),
+            accel_bias_m_s2=out[:, 10 + fk.OUT_ACCEL_BIAS : 13 + fk.OUT_ACCEL_BIAS],
         )
         if status == fk.STOPPED:
             # A gap longer than the compiled prediction covers: the rest in Python.
@@ -825,6 +831,7 @@ class Navigator:
             *record.gyro_bias,
             *record.gyro_scale,
             record.dt,
+            *record.accel_bias,
             record.stamp_s,
             0.0,  # series_ok
             0.0,  # stop
@@ -902,7 +909,14 @@ class Navigator:
                 int(counts[fk.C_LAST_ACCEPTED]),
             )
             self._epoch_record = _Epoch(
-                record[0], v[r + 6], v[r : r + 3], v[r + 3 : r + 6], v[r + 7], record[1], record[2]
+                record[0],
+                v[r + fk.REC_DT],
+                v[r : r + 3],
+                v[r + 3 : r + 6],
+                v[r + fk.REC_STAMP],
+                record[1],
+                record[2],
+                v[r + fk.REC_ACCEL_BIAS : r + fk.REC_ACCEL_BIAS + 3],
             )
         if v[fk.NS_SERIES_OK]:
             self._kernel_series = (self._epoch_record, series)
@@ -1216,7 +1230,7 @@ class Navigator:
     def _record(self, stamp: float, F: FloatArray, Qc: FloatArray) -> _Epoch:
         """What the outputs need from a filter epoch (P is never modified in place)."""
         dt = self._last_dt if self._last_dt > 0.0 else self._period
-        return _Epoch(self.ekf.P, dt, self._bg, self._sg, stamp, F, Qc)
+        return _Epoch(self.ekf.P, dt, self._bg, self._sg, stamp, F, Qc, self._ba)
 
     def _output_covariances(
         self,
@@ -1303,7 +1317,7 @@ class Navigator:
                 kernels.covariance_series(record.F, record.P, record.Qc, series[e])
                 cached = (record, series[e].copy())
         self._kernel_series = cached
-        epochs = np.array([[*r.gyro_bias, *r.gyro_scale, r.dt] for r in covs])
+        epochs = np.array([[*r.gyro_bias, *r.gyro_scale, r.dt, *r.accel_bias] for r in covs])
         out = np.empty((k, fk.OUT_SIZE))
         kernels.outputs(
             samples,
@@ -1323,6 +1337,7 @@ class Navigator:
             omega_body_rad_s=out[:, fk.OUT_OMEGA_BODY : fk.OUT_OMEGA_BODY + 3],
             pose_cov=out[:, fk.OUT_POSE : fk.OUT_POSE + 36].reshape(k, 6, 6),
             twist_cov=out[:, fk.OUT_TWIST : fk.OUT_TWIST + 36].reshape(k, 6, 6),
+            accel_bias_m_s2=out[:, fk.OUT_ACCEL_BIAS : fk.OUT_ACCEL_BIAS + 3],
         )
 
     def _outputs(
@@ -1362,4 +1377,7 @@ class Navigator:
             omega_body_rad_s=omega_b,
             pose_cov=pose_cov,
             twist_cov=twist_cov,
+            accel_bias_m_s2=np.array([r.accel_bias for r in covs], dtype=np.float64).reshape(-1, 3)[
+                sel
+            ],
         )

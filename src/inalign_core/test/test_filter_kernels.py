@@ -21,6 +21,7 @@ OUTPUTS = (
     "omega_body_rad_s",
     "pose_cov",
     "twist_cov",
+    "accel_bias_m_s2",
 )
 
 

@@ -370,11 +370,19 @@ def test_batch_chunks_and_single_steps_give_identical_outputs(
     for a, b in itertools.pairwise(edges):
         parts.append(chunked.process(stamps[a:b], gyro[a:b], accel[a:b], mag[a:b], static[a:b]))
     stepper = _moving_navigator(stamps[0], config)
-    steps = [
-        stepper.step(stamps[k], gyro[k], accel[k], mag[k], bool(static[k])) for k in range(800)
-    ]
+    steps, bias_after = [], []
+    for k in range(800):
+        steps.append(stepper.step(stamps[k], gyro[k], accel[k], mag[k], bool(static[k])))
+        bias_after.append(stepper.accel_bias_m_s2)
+    # One by one, a sample's accelerometer bias is the Navigator's after it (what the live
+    # node publishes with it); in blocks, each sample still gets its own.
+    stepped_bias = [s.accel_bias_m_s2[0] for s in steps if s is not None]
+    np.testing.assert_array_equal(
+        stepped_bias, [b for s, b in zip(steps, bias_after, strict=True) if s is not None]
+    )
+    assert np.ptp(whole.accel_bias_m_s2, axis=0).max() > 1e-6  # the filter moves it
     names = ("q_enu_flu", "pos_enu_m", "vel_enu_m_s", "vel_body_m_s", "omega_body_rad_s")
-    for name in (*names, "pose_cov", "twist_cov"):
+    for name in (*names, "pose_cov", "twist_cov", "accel_bias_m_s2"):
         joined = np.concatenate([getattr(p, name) for p in parts])
         np.testing.assert_array_equal(joined, getattr(whole, name))
         stepped = np.concatenate([getattr(s, name) for s in steps if s is not None])

@@ -171,13 +171,14 @@ def navigation_imu_rows(
     """`imu/data` rows of a session's outputs, as the strapdown node and the replay write them.
 
     ``t`` (N,) and ``f_raw`` (N, 3) are the raw samples the session was given: each output
-    gets the calibrated reading of its own sample less the filter's accelerometer bias, with
-    the noise model's white-noise variance at ``rate_hz`` (1 Hz at least).
+    gets the calibrated reading of its own sample less the filter's accelerometer bias in
+    effect at it (the same whether the samples came one by one or in blocks), with the noise
+    model's white-noise variance at ``rate_hz`` (1 Hz at least).
     """
     nav = session.navigator
     accel = session.calibration.apply_accel(f_raw[np.searchsorted(t, out.stamp_s)])
     accel_var = float(nav.noise.accel_vrw_m_s_sqrt_s.max() ** 2) * max(rate_hz, 1.0)
-    return imu_data_rows(out, accel - nav.accel_bias_m_s2, accel_var)
+    return imu_data_rows(out, accel - out.accel_bias_m_s2, accel_var)
 
 
 def fill(message: Any, row: npt.ArrayLike) -> Any:

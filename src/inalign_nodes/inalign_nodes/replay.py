@@ -175,8 +175,8 @@ class Replay:
     def process(
         self, t: FloatArray, w: FloatArray, f: FloatArray, m: FloatArray
     ) -> _Outputs | None:
-        """The session's outputs over samples, with what writing them needs of the
-        session's state now (None if there are none)."""
+        """The session's outputs over samples, with the samples and the IMU frame (None if
+        there are none)."""
         session = self.session
         assert session is not None
         if t.shape[0] == 0:
@@ -184,17 +184,19 @@ class Replay:
         out = session.process(t, w, f, m)
         if len(out) == 0:
             return None
-        imu = navigation_imu_rows(out, session, t, f, self.aligner.rate_hz)
-        return _Outputs(out, imu, self.frame_id)
+        return _Outputs(out, t, f, self.frame_id)
 
     def write(self, writer: BagWriter, job: _Outputs) -> None:
-        """Encode and write one block of outputs (needs nothing the session changes)."""
+        """Encode and write one block of outputs (they need nothing the session changes)."""
+        session = self.session
+        assert session is not None
         out = job.out
         odom = odometry_rows(out, self.q_base_imu)
+        imu = navigation_imu_rows(out, session, job.t, job.f_raw, self.aligner.rate_hz)
         odom_block = cdr.encode(
             cdr.layout(ODOMETRY_TYPE, self.odom_frame, self.base_frame), out.stamp_s, odom
         )
-        imu_block = cdr.encode(cdr.layout(IMU_TYPE, job.frame_id), out.stamp_s, job.imu_rows)
+        imu_block = cdr.encode(cdr.layout(IMU_TYPE, job.frame_id), out.stamp_s, imu)
         blocks = [(ODOMETRY_TOPIC, odom_block), (IMU_DATA_TOPIC, imu_block)]
         try:
             writer.write_block(out.stamp_s, blocks)
@@ -246,11 +248,12 @@ class Replay:
 
 @dataclass(frozen=True)
 class _Outputs:
-    """One block of navigation outputs on its way to the bag: the outputs, the `imu/data`
-    rows (which take the session's accelerometer bias after the block) and the IMU frame."""
+    """One block of navigation outputs on its way to the bag, with the raw samples' stamps
+    and specific force (for `imu/data`) and the IMU frame."""
 
     out: NavOutput
-    imu_rows: FloatArray
+    t: FloatArray
+    f_raw: FloatArray
     frame_id: str
 
 

@@ -22,6 +22,7 @@ def _output(n: int = 4) -> NavOutput:
         omega_body_rad_s=rng.normal(size=(n, 3)),
         pose_cov=a @ np.swapaxes(a, 1, 2),
         twist_cov=b @ np.swapaxes(b, 1, 2),
+        accel_bias_m_s2=rng.normal(size=(n, 3)) * 0.01,
     )
 
 

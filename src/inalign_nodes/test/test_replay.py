@@ -308,3 +308,30 @@ def test_an_error_while_navigating_in_threads_is_one_line_exit_1_and_no_output(
     # The failing block was on its own thread, and nothing ran on after the error.
     assert threads[-1].startswith(f"inalign-{where}"), threads
     assert not [t for t in threading.enumerate() if t.name.startswith("inalign-")]
+
+
+def test_imu_data_takes_each_samples_own_accelerometer_bias_whatever_the_block(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # One sample at a time is how the strapdown node runs: the replay's blocks must give
+    # the same imu/data (the filter's accelerometer bias in effect at each sample, not the
+    # one after the block).
+    from inalign_nodes import replay
+
+    sim = _sim(rest_s=12.0, swing_s=6.0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    params = str(_params(tmp_path))
+    rows = {}
+    for block in (4096, 1):
+        monkeypatch.setattr(replay, "NAVIGATION_BLOCK", block)
+        out = tmp_path / f"out{block}"
+        code, _, err = _replay(capsys, str(bag), "-o", str(out), "--params", params)
+        assert code == 0, err
+        with AnyReader([out / "bag"], default_typestore=typestore()) as reader:
+            wanted = [c for c in reader.connections if c.topic == "/imu/data"]
+            raws = [raw for _, _, raw in reader.messages(connections=wanted)]
+        decoded = cdr.decode(IMU_TYPE, raws)
+        assert decoded is not None
+        rows[block] = decoded[1]
+    assert rows[1].shape == rows[4096].shape and rows[1].shape[0] > 500
+    np.testing.assert_allclose(rows[4096][:, 25:28], rows[1][:, 25:28], rtol=0, atol=1e-12)
