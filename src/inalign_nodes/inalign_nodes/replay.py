@@ -49,7 +49,7 @@ IMU_DATA_TOPIC = "/imu/data"
 POSE_COV_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 # Blocks this short while aligning give OUT/filter.npz one sample of the filter per block.
 ALIGNMENT_BLOCK = 100
-NAVIGATION_BLOCK = 8192
+NAVIGATION_BLOCK = 4096
 # Blocks read ahead of the Navigator, and outputs waiting to be written, at most.
 BLOCKS_AHEAD = 2
 
