@@ -44,8 +44,9 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 		--event-handlers console_cohesion- summary+ status- > $(WS)/log/make-build.log 2>&1 \
 		|| { cat $(WS)/log/make-build.log; exit 1; }
 	@grep '^Summary' $(WS)/log/make-build.log
-	@echo "numba kernels into their cache (the first time: about half a minute)"
-	@$(ACTIVATE) && python -c "from inalign_core import filter_kernels; filter_kernels.warm_up()"
+	@echo "compiled kernels: numba's cache and the module built ahead of time (about a minute)"
+	@$(ACTIVATE) && python -c "from inalign_core import aot, filter_kernels; \
+		aot.main(); filter_kernels.warm_up()"
 	@touch $@
 
 demo: setup

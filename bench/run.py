@@ -364,29 +364,42 @@ def bench_core() -> dict[str, float]:
 
 
 _NUMBA_START = """
-import time
+import sys, time
 import numpy as np
+from inalign_core import aot
 t0 = time.perf_counter()
-import numba
+if aot.load() is None:
+    import numba
 t1 = time.perf_counter()
 from inalign_core import filter_kernels
 filter_kernels.warm_up()
 t2 = time.perf_counter()
-print(t1 - t0, t2 - t1)
+print(t1 - t0, t2 - t1, int("numba" in sys.modules))
 """
 
 
 def _numba_start_up() -> dict[str, float]:
-    """Seconds to import numba and to load every kernel from its cache."""
+    """Seconds to load every kernel: from the module built ahead of time (without numba),
+    and from numba's cache (importing numba, then the first call of each kernel)."""
     try:
         import numba  # noqa: F401
     except ImportError:
         return {}
-    done = subprocess.run(
-        [sys.executable, "-c", _NUMBA_START], capture_output=True, text=True, check=True
-    )
-    imported, first_call = (float(v) for v in done.stdout.split())
-    return {"numba_import_s": imported, "numba_first_call_s": first_call}
+    out: dict[str, float] = {}
+    for key, env in (("aot", {}), ("numba", {"INALIGN_NO_AOT": "1"})):
+        done = subprocess.run(
+            [sys.executable, "-c", _NUMBA_START],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, **env},
+        )
+        imported, first_call, numba_imported = (float(v) for v in done.stdout.split())
+        if key == "aot" and numba_imported:
+            continue  # not built
+        out[f"{key}_import_s"] = imported
+        out[f"{key}_first_call_s"] = first_call
+    return out
 
 
 def bench_driver(seconds: float) -> list[dict[str, Any]]:
@@ -459,7 +472,18 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             f"| one zero-velocity update (gated Joseph form) | {core['zupt_update_us']:.1f} | |",
             "",
         ]
-        if "numba_import_s" in core:
+        if "aot_first_call_s" in core:
+            lines += [
+                "Start-up of the compiled kernels (strapdown, filter epoch, outputs, whole "
+                "batch, GLRT; `filter_kernels.warm_up`): "
+                f"{core['aot_first_call_s']:.2f} s from the module `make setup` builds ahead "
+                "of time (`inalign_core.aot`, numba not imported); with `INALIGN_NO_AOT=1`, "
+                f"numba's import {core['numba_import_s']:.2f} s and the kernels from its cache "
+                f"{core['numba_first_call_s']:.2f} s. The nodes load them at start, a replay "
+                "at its start.",
+                "",
+            ]
+        elif "numba_import_s" in core:
             lines += [
                 f"numba start-up: import {core['numba_import_s']:.2f} s, the kernels "
                 "(strapdown, filter epoch, outputs, whole batch, GLRT) "

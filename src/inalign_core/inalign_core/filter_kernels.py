@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core import aiding, earth, ekf, strapdown
+from inalign_core import aiding, aot, earth, ekf, strapdown
 from inalign_core import error_model as em
 from inalign_core.types import FloatArray
 
@@ -1238,9 +1238,37 @@ def glrt_windows(gyro: FloatArray, accel: FloatArray, config: FloatArray, out: F
 
 
 class Kernels:
-    """The compiled kernels (numba), loaded or compiled on first use."""
+    """The compiled kernels: numba's JIT dispatchers, or the functions of the module built
+    ahead of time (:mod:`inalign_core.aot`), each behind its argument check."""
 
-    def __init__(self, numba: Any) -> None:
+    def __init__(
+        self,
+        filter_epoch: Callable[..., Any],
+        covariance_series: Callable[..., Any],
+        outputs: Callable[..., Any],
+        navigate: Callable[..., Any],
+        glrt_windows: Callable[..., Any],
+    ) -> None:
+        self.filter_epoch = filter_epoch
+        self.covariance_series = covariance_series
+        self.outputs = outputs
+        self.navigate = navigate
+        self.glrt_windows = glrt_windows
+
+
+_JIT: list[Kernels] = []
+
+
+def jit_kernels() -> Kernels:
+    """numba's JIT of the kernels (compiled, or loaded from its cache, at first call).
+
+    Raises RuntimeError without numba.
+    """
+    if not _JIT:
+        numba = strapdown.numba_module()
+        if numba is None:
+            raise RuntimeError("numba is not installed (or INALIGN_NO_NUMBA is set)")
+
         def jit(func: Callable[..., Any]) -> Any:
             return strapdown.jit(numba, func)
 
@@ -1250,7 +1278,7 @@ class Kernels:
         g["em_f_entries"] = jit(em.f_entries)
         g["ekf_rotate_by_phi"] = jit(ekf.rotate_by_phi)
         g["earth_gravity_at"] = jit(earth.gravity_at)
-        g["sd_mechanize"] = strapdown.compiled_kernel()
+        g["sd_mechanize"] = strapdown.jit_mechanize()
         for name in (
             "_system",
             "_dcm",
@@ -1266,14 +1294,19 @@ class Kernels:
             "_emit",
         ):
             g[name] = jit(g[name])
-        self.filter_epoch = jit(filter_epoch)
-        g["filter_epoch"] = self.filter_epoch
-        self.covariance_series = jit(covariance_series)
-        g["covariance_series"] = self.covariance_series
+        g["filter_epoch"] = jit(filter_epoch)
+        g["covariance_series"] = jit(covariance_series)
         g["_epoch"] = jit(_epoch)
-        self.outputs = jit(outputs)
-        self.navigate = jit(navigate)
-        self.glrt_windows = jit(glrt_windows)
+        _JIT.append(
+            Kernels(
+                g["filter_epoch"],
+                g["covariance_series"],
+                jit(outputs),
+                jit(navigate),
+                jit(glrt_windows),
+            )
+        )
+    return _JIT[0]
 
 
 _LOADED: list[Kernels | None] = []
@@ -1283,13 +1316,28 @@ def warm_up() -> bool:
     """Compile the kernels and the strapdown's now (or load them from numba's cache).
 
     Otherwise each is compiled at its first call: seconds the first time, a few tenths of
-    a second from the cache, which a node would spend inside its first callbacks. Returns
-    False without numba.
+    a second from the cache, which a node would spend inside its first callbacks. With the
+    module built ahead of time nothing is compiled (a millisecond). Returns False without
+    compiled kernels.
     """
     kernels = load()
     mechanize = strapdown.compiled_kernel()
     if kernels is None or mechanize is None:
         return False
+    exercise(kernels, mechanize)
+    return True
+
+
+def exercise(kernels: Kernels, mechanize: Callable[..., Any]) -> dict[str, tuple[Any, ...]]:
+    """One call of each kernel, with the argument types the Navigator and detector use;
+    returns each one's arguments."""
+    calls: dict[str, tuple[Any, ...]] = {}
+
+    def call(name: str, *args: Any) -> Any:
+        calls[name] = args
+        function = mechanize if name == "mechanize" else getattr(kernels, name)
+        return function(*args)
+
     n = 15
     eye = np.eye(n)
     s = np.zeros(STATE_SIZE)
@@ -1303,13 +1351,14 @@ def warm_up() -> bool:
     params[P_MAG] = 1.0
     flags = np.ones(FLAGS_SIZE, dtype=np.int64)
     flags[F_SCALE] = 0
-    P, _, _ = kernels.filter_epoch(eye, 0.0 * eye, s, np.eye(3), params, flags, np.empty(8))
+    P, _, _ = call("filter_epoch", eye, 0.0 * eye, s, np.eye(3), params, flags, np.empty(8))
     series = np.zeros((1, 4, 144))
-    kernels.covariance_series(np.zeros((n, n)), P, eye, series[0])
+    call("covariance_series", np.zeros((n, n)), P, eye, series[0])
     samples = np.zeros((1, 14))
     samples[0, 0] = 1.0
     epochs = np.ones((1, EPOCH_SIZE))
-    kernels.outputs(
+    call(
+        "outputs",
         samples,
         np.zeros(1, dtype=np.int64),
         P[None].copy(),
@@ -1324,7 +1373,8 @@ def warm_up() -> bool:
     ns[NS_REC + REC_DT] = 0.01
     inp = np.zeros((2, IN_SIZE))
     inp[1, IN_T] = 0.01
-    kernels.navigate(
+    call(
+        "navigate",
         inp,
         ns,
         P,
@@ -1337,17 +1387,31 @@ def warm_up() -> bool:
         np.zeros(COUNTS_SIZE, dtype=np.int64),
     )
     config = np.array([2.0, 0.0, 0.0, 0.0, 0.0, 9.8, 0.0, 1.0, 1.0])
-    kernels.glrt_windows(np.zeros((2, 3)), np.zeros((2, 3)), config, np.empty(1))
+    call("glrt_windows", np.zeros((2, 3)), np.zeros((2, 3)), config, np.empty(1))
     state = np.zeros(22)
     state[0] = 1.0
     corr = np.array([0.0] * 6 + [1.0] * 6)
-    mechanize(state, np.zeros(7), 0, 0, np.empty(0), 0, False, corr, np.zeros(9))
-    return True
+    call("mechanize", state, np.zeros(7), 0, 0, np.empty(0), 0, False, corr, np.zeros(9))
+    return calls
+
+
+def _jit_kernel(name: str) -> Callable[[], Callable[..., Any]]:
+    def kernel() -> Callable[..., Any]:
+        function: Callable[..., Any] = getattr(jit_kernels(), name)
+        return function
+
+    return kernel
 
 
 def load() -> Kernels | None:
-    """The compiled kernels, or None without numba (or with ``INALIGN_NO_NUMBA=1``)."""
+    """The compiled kernels: the module built ahead of time where it is there for these
+    sources (:mod:`inalign_core.aot`), else numba's JIT; None without numba (or with
+    ``INALIGN_NO_NUMBA=1``)."""
     if not _LOADED:
-        numba = strapdown.numba_module()
-        _LOADED.append(None if numba is None else Kernels(numba))
+        names = ("filter_epoch", "covariance_series", "outputs", "navigate", "glrt_windows")
+        built = [aot.checked(name, _jit_kernel(name)) for name in names]
+        if all(f is not None for f in built):
+            _LOADED.append(Kernels(*built))  # type: ignore[arg-type]
+        else:
+            _LOADED.append(None if strapdown.numba_module() is None else jit_kernels())
     return _LOADED[0]

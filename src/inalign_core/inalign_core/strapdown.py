@@ -969,12 +969,17 @@ class _Kernel:
         self.python_samples = 0
 
     def load(self) -> Callable[..., None] | None:
-        """The compiled kernel (compiled or taken from numba's cache now), or None."""
+        """The compiled kernel (built ahead of time, or numba's: compiled or taken from its
+        cache now), or None."""
         if not self.loaded:
             self.loaded = True
-            numba = numba_module()
-            if numba is not None:
-                self.compiled = jit(numba, mechanize)
+            from inalign_core import aot
+
+            built = aot.checked("mechanize", jit_mechanize)
+            if built is not None:
+                self.compiled = built
+            elif numba_module() is not None:
+                self.compiled = jit_mechanize()
         return self.compiled
 
     def pick(self, n: int) -> Callable[..., None] | None:
@@ -988,6 +993,18 @@ class _Kernel:
 
 
 _KERNEL = _Kernel()
+_JIT_MECHANIZE: list[Any] = []
+
+
+def jit_mechanize() -> Any:
+    """numba's JIT of :func:`mechanize` (one dispatcher per process); RuntimeError without
+    numba."""
+    if not _JIT_MECHANIZE:
+        numba = numba_module()
+        if numba is None:
+            raise RuntimeError("numba is not installed (or INALIGN_NO_NUMBA is set)")
+        _JIT_MECHANIZE.append(jit(numba, mechanize))
+    return _JIT_MECHANIZE[0]
 
 
 def compiled_kernel() -> Callable[..., None] | None:
@@ -1013,8 +1030,11 @@ def compiled_chosen() -> bool:
 
 
 def compiled_pays_off(samples: int) -> bool:
-    """Whether a run of this many samples is long enough for numba's start-up cost."""
-    return samples >= _COMPILE_AFTER
+    """Whether a run of this many samples is long enough for numba's start-up cost (any
+    run is, with the kernels built ahead of time: they load in a millisecond)."""
+    from inalign_core import aot
+
+    return samples >= _COMPILE_AFTER or aot.load() is not None
 
 
 def use_compiled(mode: str) -> bool:

@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from inalign_core import ekf, filter_kernels, strapdown
+from inalign_core import aot, ekf, filter_kernels, strapdown
 from inalign_core import navigation as nav
 from inalign_core.imu import NoiseModel
 from inalign_core.simulate import make_scenario, simulate
@@ -209,16 +209,20 @@ def test_a_broken_covariance_raises_the_same_error_in_both(
 
 
 def test_warm_up_compiles_every_kernel(compiled: None) -> None:
-    assert filter_kernels.warm_up()
     kernels = filter_kernels.load()
     assert kernels is not None
-    for kernel in (
-        kernels.filter_epoch,
-        kernels.covariance_series,
-        kernels.outputs,
-        kernels.navigate,
-    ):
-        assert kernel.signatures, kernel
+    before = {name: getattr(k, "fallbacks", 0) for name, k in vars(kernels).items()}
+    assert filter_kernels.warm_up()
+    for name, kernel in vars(kernels).items():
+        if isinstance(kernel, aot.Checked):
+            # Built ahead of time: the warm-up's calls have the built argument types.
+            assert kernel.fallbacks == before[name], name
+        else:
+            assert kernel.signatures, name
+    jit = filter_kernels.jit_kernels()
+    filter_kernels.exercise(jit, strapdown.jit_mechanize())
+    for name, kernel in vars(jit).items():
+        assert kernel.signatures, name
 
 
 def test_compiled_glrt_statistic_is_the_numpy_one_bit_for_bit(
@@ -245,3 +249,50 @@ def test_compiled_glrt_statistic_is_the_numpy_one_bit_for_bit(
         [decision.update(gyro[a : a + 37], accel[a : a + 37])[0] for a in range(0, 2000, 37)]
     )
     np.testing.assert_array_equal(got[11:], expected[:1989])
+
+
+@pytest.fixture
+def built() -> Iterator[filter_kernels.Kernels]:
+    if aot.load() is None:
+        pytest.skip("the ahead-of-time module is not built (make setup builds it)")
+    kernels = filter_kernels.load()
+    assert kernels is not None and isinstance(kernels.navigate, aot.Checked)
+    yield kernels
+    strapdown.use_compiled("auto")
+
+
+@pytest.mark.parametrize("troubled", [False, True], ids=["clean", "troubled"])
+@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
+def test_the_built_kernels_give_the_jits_numbers_bit_for_bit(
+    record: tuple[FloatArray, ...],
+    config: nav.NavConfig,
+    troubled: bool,
+    built: filter_kernels.Kernels,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    stamps, gyro, accel, mag, static = _troubled(record) if troubled else record[:5]
+    handed_on = [k.fallbacks for k in vars(built).values()]
+    runs = []
+    for kernels, mechanize in (
+        (built, strapdown.compiled_kernel()),
+        (filter_kernels.jit_kernels(), strapdown.jit_mechanize()),
+    ):
+        monkeypatch.setattr(filter_kernels, "load", lambda kernels=kernels: kernels)
+        monkeypatch.setattr(strapdown._KERNEL, "compiled", mechanize)
+        navigator = _navigator(record, config, "compiled")
+        assert navigator._kernels is kernels
+        out = []
+        for a in range(0, stamps.shape[0], 300):  # whole batches and the Python loop's gaps
+            b = a + 300
+            out.append(navigator.process(stamps[a:b], gyro[a:b], accel[a:b], mag[a:b], static[a:b]))
+        runs.append((navigator, out))
+    (fast, out_fast), (jit, out_jit) = runs
+    assert [k.fallbacks for k in vars(built).values()] == handed_on, (
+        "a call went to the JIT: its argument types were not the built ones"
+    )
+    for name in ("stamp_s", *OUTPUTS):
+        a = np.concatenate([getattr(o, name) for o in out_jit])
+        b = np.concatenate([getattr(o, name) for o in out_fast])
+        np.testing.assert_array_equal(b, a, err_msg=name)
+    np.testing.assert_array_equal(fast.ekf.P, jit.ekf.P)
+    assert fast.stats == jit.stats and fast.ekf.accepted == jit.ekf.accepted
