@@ -238,11 +238,14 @@ def resimulate_bias(data: InputData, until_s: float) -> bool:
             return False
         # A live recording of the simulation (the GX2 emulator playing it, `inalign_demo`)
         # starts at sample `first_sample` of it, stamped `stamp_offset_s` later by the
-        # driver's clock, its values rounded to the float32 of the wire.
+        # driver's clock, its values rounded to the float32 of the wire. The driver's
+        # stamps follow the device clock through its offset filter, a period or more off
+        # it while the filter settles: the values identify the samples, the stamps are
+        # checked to a few periods.
         recording = meta.get("recording") or {}
         first = int(recording.get("first_sample", 0))
         offset = float(recording.get("stamp_offset_s", 0.0))
-        stamp_tol = 0.5 / scenario.rate_hz if recording else 1e-8
+        stamp_tol = 3.0 / scenario.rate_hz if recording else 1e-8
         rtol, atol = (1e-6, 1e-9) if recording else (0.0, 1e-12)
         stamps: list[FloatArray] = []
         gyro: list[FloatArray] = []
