@@ -118,6 +118,12 @@ def read_floor(bag: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
+def _has_aot() -> bool:
+    from inalign_core import aot
+
+    return aot.load() is not None
+
+
 def _has_numba() -> bool:
     from inalign_core import strapdown
 
@@ -134,8 +140,8 @@ def bench_replay(quick: bool) -> dict[str, Any]:
     runs = {}
     for name, bag, env, repeat in (
         ("short", short, {}, 1),
-        # The best of two: the VM's disk and neighbours vary from one run to the next.
-        ("long", long, {}, 2),
+        # The best of three: the VM's disk and neighbours vary from one run to the next.
+        ("long", long, {}, 3),
         ("long_python", long, {"INALIGN_NO_NUMBA": "1"}, 1),
     ):
         target = TMP / f"replay_{name}"
@@ -153,6 +159,7 @@ def bench_replay(quick: bool) -> dict[str, Any]:
         "floor_s": floor_s,
         "floor_samples_per_s": samples / floor_s,
         "numba": _has_numba(),
+        "aot": _has_aot(),
         "replay_s": wall,
         "replay_samples_per_s": samples / wall,
         "ratio_to_floor": wall / floor_s,
@@ -427,7 +434,11 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
     ]
     replay = results.get("replay")
     if replay:
-        loop = "numba kernel" if replay["numba"] else "plain Python (numba not installed)"
+        loop = (
+            ("compiled kernels built ahead of time" if replay.get("aot") else "numba's JIT")
+            if replay["numba"]
+            else "plain Python (numba not installed)"
+        )
         lines += [
             "## Replay (full mode, simulated static-pendulum at 100 Hz)",
             "",
@@ -438,7 +449,7 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             " samples/s) | rosbags AnyReader reads and deserialises /imu/data_raw + /imu/mag |",
             f"| replay | {replay['replay_s']:.1f} s ({replay['replay_samples_per_s']:,.0f}"
             f" samples/s) | `inalign replay BAG -o OUT` wall time, start-up included, best of"
-            f" two runs; {loop} |",
+            f" three runs; {loop} |",
             f"| ratio to floor | {replay['ratio_to_floor']:.2f} | replay / floor (target <= 2) |",
             f"| replay, plain Python | {replay['replay_python_s']:.1f} s "
             f"({replay['replay_python_samples_per_s']:,.0f} samples/s), ratio "
