@@ -152,17 +152,20 @@ class ReadCounts:
     frame_ids: set[str] = field(default_factory=set)
 
 
-def _open_reader(path: Path) -> AnyReader:
-    """An open AnyReader of a bag; the Jazzy types are built only for a bag that carries no
-    message definitions (rosbag2 stores them from Iron on)."""
-    reader = AnyReader([path])
+def open_bag(path: Path) -> AnyReader:
+    """An open AnyReader of a bag, or BagError naming it; the Jazzy types are built only for
+    a bag that carries no message definitions (rosbag2 stores them from Iron on)."""
     try:
-        reader.open()
-    except AnyReaderError as error:
-        if "no type definitions" not in str(error):
-            raise
-        reader = AnyReader([path], default_typestore=typestore())
-        reader.open()
+        reader = AnyReader([path])
+        try:
+            reader.open()
+        except AnyReaderError as error:
+            if "no type definitions" not in str(error):
+                raise
+            reader = AnyReader([path], default_typestore=typestore())
+            reader.open()
+    except (AnyReaderError, ReaderError, OSError, ValueError, KeyError) as error:
+        raise BagError(f"{path}: not a readable rosbag2 recording ({error})") from None
     return reader
 
 
@@ -190,10 +193,7 @@ class ImuBagReader:
         self.counts = ReadCounts()
         if not self.path.exists():
             raise BagError(f"{self.path}: no such bag")
-        try:
-            self._reader = _open_reader(self.path)
-        except (AnyReaderError, ReaderError, OSError, ValueError, KeyError) as error:
-            raise BagError(f"{self.path}: not a readable rosbag2 recording ({error})") from None
+        self._reader = open_bag(self.path)
         topics = {c.topic: c.msgtype for c in self._reader.connections}
         self._imu = self._connections(imu_topic, IMU_TYPE, topics)
         self._mag = (

@@ -18,8 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.rosbag2 import ReaderError
 
 from inalign_core import calibration as fit
 from inalign_core import earth
@@ -27,7 +25,7 @@ from inalign_core.imu import Calibration, m_s2_to_mg
 from inalign_core.static_detector import GlrtConfig, detect_static
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
-from inalign_nodes.bagio import MAG_TYPE, BagError, ImuBagReader, typestore
+from inalign_nodes.bagio import MAG_TYPE, BagError, ImuBagReader, open_bag
 from inalign_nodes.calibration_io import read_calibration, write_calibration
 from inalign_nodes.cli import CliError, output_path
 
@@ -105,11 +103,7 @@ def read_mag(path: Path, topic: str) -> FloatArray:
     """All magnetometer samples of a topic, (N, 3) T, in recording order."""
     if not path.exists():
         raise BagError(f"{path}: no such bag")
-    try:
-        reader = AnyReader([path], default_typestore=typestore())
-        reader.open()
-    except (AnyReaderError, ReaderError, OSError, ValueError, KeyError) as error:
-        raise BagError(f"{path}: not a readable rosbag2 recording ({error})") from None
+    reader = open_bag(path)
     try:
         topics = {c.topic: c.msgtype for c in reader.connections}
         if topic not in topics:

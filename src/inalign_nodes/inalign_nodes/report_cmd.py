@@ -34,15 +34,13 @@ from typing import Any
 
 import numpy as np
 import yaml
-from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.rosbag2 import ReaderError
 
 from inalign_core import earth
 from inalign_core.imu import STANDARD_GRAVITY_M_S2
 from inalign_core.rotation import quat_from_xyzw, quat_rotate, quat_to_dcm, quat_to_euler
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
-from inalign_nodes.bagio import TRUTH_KEY, BagError, ImuBagReader, typestore
+from inalign_nodes.bagio import TRUTH_KEY, BagError, ImuBagReader, open_bag
 from inalign_nodes.cli import CliError, output_path
 
 ODOMETRY_TOPIC = "/odometry/ins"
@@ -85,11 +83,7 @@ def read_topics(
     :mod:`inalign_nodes.cdr`); only that slice is held, so a long Odometry topic stays small.
     Topics the bag does not have come back empty.
     """
-    try:
-        reader = AnyReader([bag], default_typestore=typestore())
-        reader.open()
-    except (AnyReaderError, ReaderError, OSError, ValueError, KeyError) as error:
-        raise BagError(f"{bag}: not a readable rosbag2 recording ({error})") from None
+    reader = open_bag(bag)
     stamps: dict[str, list[FloatArray]] = {t: [] for t in wanted}
     values: dict[str, list[FloatArray]] = {t: [] for t in wanted}
     try:
