@@ -139,12 +139,13 @@ def load() -> tuple[ModuleType, dict[str, list[Spec]]] | None:
 
 
 def _import(path: Path) -> tuple[ModuleType, dict[str, list[Spec]]] | None:
-    specs_path = path.with_name(path.name.split(".")[0] + ".json")
+    name = path.name.split(".")[0]
+    specs_path = path.with_name(name + ".json")
     if not path.is_file() or not specs_path.is_file():
         return None
     try:
         specs = json.loads(specs_path.read_text())
-        spec = importlib.util.spec_from_file_location(module_name(), path)
+        spec = importlib.util.spec_from_file_location(name, path)
         if spec is None or spec.loader is None:
             return None
         module = importlib.util.module_from_spec(spec)
@@ -204,7 +205,8 @@ def build(directory: Path = DIRECTORY) -> Path:
     calls = filter_kernels.exercise(jit, mechanize)
     functions = {name: getattr(jit, name) for name in KERNELS if name != "mechanize"}
     functions["mechanize"] = mechanize
-    name = module_name()
+    target = module_path(directory)
+    name = target.name.split(".")[0]
     directory.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".build-", dir=directory))
     try:
@@ -233,7 +235,6 @@ def build(directory: Path = DIRECTORY) -> Path:
             pycc_compiler.Flags = flags_class
         built = staging / cc.output_file
         (staging / f"{name}.json").write_text(json.dumps(specs))
-        target = module_path(directory)
         for old in directory.glob(PREFIX + "*"):
             with contextlib.suppress(OSError):
                 old.unlink()
@@ -247,8 +248,9 @@ def build(directory: Path = DIRECTORY) -> Path:
 def main() -> int:
     """``python -m inalign_core.aot``: build the module (``make setup`` runs this)."""
     started = time.perf_counter()
-    if _import(module_path()) is not None:
-        print(f"ahead-of-time kernels: {module_path().name} (up to date)")
+    path = module_path()
+    if _import(path) is not None:
+        print(f"ahead-of-time kernels: {path.name} (up to date)")
         return 0
     try:
         path = build()
