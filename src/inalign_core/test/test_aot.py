@@ -5,22 +5,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
 
-from inalign_core import aot, filter_kernels, strapdown
-
-
-@pytest.fixture
-def built() -> Iterator[filter_kernels.Kernels]:
-    if aot.load() is None:
-        pytest.skip("the ahead-of-time module is not built (make setup builds it)")
-    kernels = filter_kernels.load()
-    assert kernels is not None and isinstance(kernels.navigate, aot.Checked)
-    yield kernels
-    strapdown.use_compiled("auto")
+from inalign_core import aot, filter_kernels
 
 
 def test_arguments_of_other_types_go_to_the_jit(built: filter_kernels.Kernels) -> None:

@@ -251,16 +251,6 @@ def test_compiled_glrt_statistic_is_the_numpy_one_bit_for_bit(
     np.testing.assert_array_equal(got[11:], expected[:1989])
 
 
-@pytest.fixture
-def built() -> Iterator[filter_kernels.Kernels]:
-    if aot.load() is None:
-        pytest.skip("the ahead-of-time module is not built (make setup builds it)")
-    kernels = filter_kernels.load()
-    assert kernels is not None and isinstance(kernels.navigate, aot.Checked)
-    yield kernels
-    strapdown.use_compiled("auto")
-
-
 @pytest.mark.parametrize("troubled", [False, True], ids=["clean", "troubled"])
 @pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
 def test_the_built_kernels_give_the_jits_numbers_bit_for_bit(

@@ -129,6 +129,12 @@ class Replay:
         self.frame_id = "imu_link"
         self.odometry_messages = 0
 
+    def imu_frame(self, reader: ImuBagReader) -> str:
+        """The IMU frame of what the reader has read so far (the first in order if there
+        are several), or the one so far if none."""
+        ids = reader.counts.frame_ids
+        return sorted(ids)[0] if ids else self.frame_id
+
     def open_writer(self, path: Path, storage: str) -> BagWriter:
         writer = BagWriter(path, storage=storage)
         writer.add_topic(RESULT_TOPIC, IMU_TYPE, latched=True)
@@ -222,8 +228,7 @@ class Replay:
             block = next(blocks, None)
             if block is None:
                 return None
-            ids = reader.counts.frame_ids
-            return block, sorted(ids)[0] if ids else self.frame_id
+            return block, self.imu_frame(reader)
 
         with (
             ThreadPoolExecutor(1, "inalign-read") as reading,
@@ -343,8 +348,7 @@ def _run(args: argparse.Namespace) -> int:
                 result: AlignmentResult | None = None
                 blocks = reader.blocks()
                 for block in blocks:
-                    if reader.counts.frame_ids:
-                        replay.frame_id = sorted(reader.counts.frame_ids)[0]
+                    replay.frame_id = replay.imu_frame(reader)
                     progress.update(float(block.stamps[-1]))
                     result = replay.aligner.add(
                         block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t

@@ -230,11 +230,17 @@ def test_a_long_bag_runs_compiled_with_the_numbers_of_the_numpy_code(
     np.testing.assert_allclose(odometry[1], odometry[0], rtol=1e-8, atol=1e-8)
 
 
+def _swing_bag(tmp_path: Path) -> tuple[Path, str]:
+    """A bag of 12 s at rest and a 6 s swing, and the short-window parameter file."""
+    sim = _sim(rest_s=12.0, swing_s=6.0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    return bag, str(_params(tmp_path))
+
+
 def _sequential_navigation(self, writer, reader, blocks, progress) -> None:  # type: ignore[no-untyped-def]
     """`Replay.navigate_blocks` in one thread: each block read, navigated and written."""
     for block in blocks:
-        if reader.counts.frame_ids:
-            self.frame_id = sorted(reader.counts.frame_ids)[0]
+        self.frame_id = self.imu_frame(reader)
         self.navigate(writer, block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t)
 
 
@@ -243,9 +249,7 @@ def test_navigation_in_three_threads_writes_what_one_thread_writes(
 ) -> None:
     from inalign_nodes import replay
 
-    sim = _sim(rest_s=12.0, swing_s=6.0)
-    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
-    params = str(_params(tmp_path))
+    bag, params = _swing_bag(tmp_path)
     # Many short blocks: the reader, the Navigator and the writer overlap all the way.
     monkeypatch.setattr(replay, "NAVIGATION_BLOCK", 37)
     code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "threads"), "--params", params)
@@ -268,8 +272,7 @@ def test_an_error_while_navigating_in_threads_is_one_line_exit_1_and_no_output(
 
     from inalign_nodes import bagio, replay
 
-    sim = _sim(rest_s=12.0, swing_s=6.0)
-    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    bag, params = _swing_bag(tmp_path)
     monkeypatch.setattr(replay, "NAVIGATION_BLOCK", 37)
     threads: list[str] = []
     if where == "read":
@@ -296,9 +299,7 @@ def test_an_error_while_navigating_in_threads_is_one_line_exit_1_and_no_output(
 
         monkeypatch.setattr(bagio.BagWriter, "write_block", failing_write)
         message = "cannot write the output bag \\(No space left on device\\)"
-    code, _, err = _replay(
-        capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(_params(tmp_path))
-    )
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"), "--params", params)
     assert code == 1
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in err, err
@@ -318,9 +319,7 @@ def test_imu_data_takes_each_samples_own_accelerometer_bias_whatever_the_block(
     # one after the block).
     from inalign_nodes import replay
 
-    sim = _sim(rest_s=12.0, swing_s=6.0)
-    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
-    params = str(_params(tmp_path))
+    bag, params = _swing_bag(tmp_path)
     rows = {}
     for block in (4096, 1):
         monkeypatch.setattr(replay, "NAVIGATION_BLOCK", block)
