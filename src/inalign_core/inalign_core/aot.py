@@ -92,39 +92,73 @@ class Checked:
         self.specs = specs
         self.fallback = fallback
         self.fallbacks = 0  # calls handed to the JIT
+        self._check = _checker(specs)
 
     def __call__(self, *args: Any) -> Any:
-        if len(args) == len(self.specs) and all(
-            _matches(a, s) for a, s in zip(args, self.specs, strict=True)
-        ):
+        if self._check(args):
             return self.fast(*args)
         self.fallbacks += 1
         return self.fallback()(*args)
 
 
-def _matches(value: Any, spec: Spec) -> bool:
+def _checker(specs: list[Spec]) -> Callable[[tuple[Any, ...]], bool]:
+    """The test of a call's arguments against the built types, as one generated function.
+
+    A node calls the kernels for every sample: one expression over all arguments costs a
+    third of calling a test per argument (reading a dtype's name alone takes 5 us).
+    """
+    names: dict[str, Any] = {
+        "_ndarray": np.ndarray,
+        "_bools": (bool, np.bool_),
+        "_ints": (int, np.integer),
+        "_floats": (float, np.floating),
+    }
+    variables = [f"a{i}" for i in range(len(specs))]
+    tests = [_test(spec, var, names) for spec, var in zip(specs, variables, strict=True)]
+    source = (
+        "def check(args):\n"
+        f"    if len(args) != {len(specs)}:\n"
+        "        return False\n"
+        + (f"    {', '.join(variables)}, = args\n" if specs else "")
+        + f"    return {' and '.join(tests) or 'True'}\n"
+    )
+    exec(source, names)  # our own expression over the built types
+    check: Callable[[tuple[Any, ...]], bool] = names["check"]
+    return check
+
+
+def _test(spec: Spec, var: str, names: dict[str, Any]) -> str:
+    """A Python expression true when ``var`` is of the built type ``spec``."""
     kind = spec[0]
     if kind == "array":
+        dtype = f"_dtype{len(names)}"
+        names[dtype] = np.dtype(spec[1])
+        # numpy's built-in dtypes are single objects; equality covers any other instance.
+        # carray: C-contiguous, aligned and writeable.
         return (
-            isinstance(value, np.ndarray)
-            and value.dtype.name == spec[1]
-            and value.dtype.isnative
-            and value.ndim == spec[2]
-            and value.flags.c_contiguous
-            and value.flags.writeable
-            and value.flags.aligned
+            f"(isinstance({var}, _ndarray) and {var}.ndim == {int(spec[2])} and "
+            f"({var}.dtype is {dtype} or ({var}.dtype == {dtype} and {var}.dtype.isnative))"
+            f" and {var}.flags.carray)"
         )
     if kind == "tuple":
+        members = spec[1]
+        parts = [_test(member, f"{var}[{i}]", names) for i, member in enumerate(members)]
         return (
-            isinstance(value, tuple)
-            and len(value) == len(spec[1])
-            and all(_matches(v, s) for v, s in zip(value, spec[1], strict=True))
+            f"(isinstance({var}, tuple) and len({var}) == {len(members)}"
+            + "".join(f" and {part}" for part in parts)
+            + ")"
         )
     if kind == "bool":
-        return isinstance(value, bool | np.bool_)
+        return f"isinstance({var}, _bools)"
     if kind == "int":
-        return isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
-    return isinstance(value, float | np.floating)
+        return f"(isinstance({var}, _ints) and not isinstance({var}, _bools))"
+    if kind == "float":
+        return f"isinstance({var}, _floats)"
+    raise ValueError(f"unknown argument type {spec!r}")
+
+
+def _matches(value: Any, spec: Spec) -> bool:
+    return _checker([spec])((value,))
 
 
 _LOADED: list[tuple[ModuleType, dict[str, list[Spec]]] | None] = []
