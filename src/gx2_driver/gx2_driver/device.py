@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
 import queue
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -150,6 +152,8 @@ class Gx2Stats:
 
 
 _STREAMABLE = p.SAMPLE_RECORDS
+# The most one read takes: 0.36 s of the port at 115200 baud.
+READ_SIZE = 4096
 _ID_ORDER = (p.Identifier.MODEL_NAME, p.Identifier.MODEL_NUMBER, p.Identifier.SERIAL_NUMBER)
 _UNSUPPORTED_NAMES = ("GX3", "GX4", "GX5", "CX5", "CV5", "CV7", "GQ7")
 
@@ -459,7 +463,22 @@ class Gx2Device:
             ser.write(data)
 
     def _read(self, ser: serial.Serial) -> bytes:
-        return bytes(ser.read(max(1, ser.in_waiting)))
+        """What the port has, waiting up to its timeout for the first byte.
+
+        A record arrives in one piece: taken in one read after one wait (pyserial's read of
+        the first byte and then of the rest woke the thread twice per record, with six
+        system calls where this makes two).
+        """
+        fd = ser.fileno()
+        if not select.select([fd], [], [], ser.timeout)[0]:
+            return b""
+        try:
+            data = os.read(fd, READ_SIZE)
+        except (BlockingIOError, InterruptedError):  # taken by another reader meanwhile
+            return b""
+        if not data:
+            raise serial.SerialException(f"{self.port} is readable but gave no data (unplugged?)")
+        return data
 
     def _transact(
         self,
@@ -715,14 +734,15 @@ class Gx2Device:
             gyro = rec.delta_angle_rad / dt
         else:  # not reachable for the streamable records
             return None
-        if not (np.all(np.isfinite(accel)) and np.all(np.isfinite(gyro))):
+        # A sum is finite when every term is (float32 readings cannot overflow it).
+        if not math.isfinite(float(accel.sum()) + float(gyro.sum())):
             self._invalid_samples += 1
             self._emit("invalid_sample", "warn", f"non-finite accel/gyro at ticks {rec.ticks}")
             return None
         mag_t: FloatArray | None = None
         mag_invalid = False
         if rec.mag_gauss is not None:
-            if np.all(np.isfinite(rec.mag_gauss)):
+            if math.isfinite(float(rec.mag_gauss.sum())):
                 mag_t = rec.mag_gauss * p.TESLA_PER_GAUSS
             else:
                 mag_invalid = True

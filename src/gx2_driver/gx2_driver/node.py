@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import sys
 import threading
 from collections.abc import Sequence
@@ -317,6 +318,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         node = Gx2Node()
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
+        # What start-up made stays for the process's life: out of the collector's passes.
+        gc.collect()
+        gc.freeze()
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
