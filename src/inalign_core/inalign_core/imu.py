@@ -328,6 +328,11 @@ class Calibration:
             },
         }
 
+    def is_identity(self, sensor: str) -> bool:
+        """True when ``sensor`` (gyro, accel or mag) has no correction: its readings are
+        used as they are."""
+        return self._identity[("gyro", "accel", "mag").index(sensor)]
+
     def apply_gyro(self, gyro_raw_rad_s: npt.ArrayLike) -> FloatArray:
         """Corrected angular rate ``matrix @ (raw - bias)``; shape (..., 3), rad/s."""
         return _apply(

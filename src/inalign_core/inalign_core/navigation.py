@@ -40,6 +40,7 @@ the same noise twice and make the horizontal gyro biases overconfident.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -57,6 +58,7 @@ from inalign_core.types import FloatArray
 # Position and phi among the error states (the pose covariance), and a 3 x 3 identity.
 _POSE_INDEX = np.r_[0:3, 6:9]
 _EYE3 = np.eye(3)
+_NAN3 = (math.nan, math.nan, math.nan)
 
 
 class _Epoch(NamedTuple):
@@ -584,8 +586,39 @@ class Navigator:
                 raise NavigationError(f"static_flags must have shape ({n},), got {st.shape}")
         if self._navigate_compiled and not self.ekf.x.any():
             assert self._kernels is not None
-            return self._navigate(self._kernels, t, w, f, m, st)
+            fk = filter_kernels
+            inp = np.empty((n, fk.IN_SIZE))
+            inp[:, fk.IN_T] = t
+            inp[:, fk.IN_GYRO : fk.IN_GYRO + 3] = w
+            inp[:, fk.IN_ACCEL : fk.IN_ACCEL + 3] = f
+            inp[:, fk.IN_MAG : fk.IN_MAG + 3] = math.nan if m is None else m
+            inp[:, fk.IN_STATIC] = st
+            return self._navigate(self._kernels, inp, m is not None)
         return self._process(t, w, f, m, st)
+
+    def process_sample(
+        self,
+        stamp_s: float,
+        gyro_rad_s: Sequence[float],
+        accel_m_s2: Sequence[float],
+        mag_t: Sequence[float] | None,
+        static: bool,
+    ) -> NavOutput:
+        """:meth:`process` of one sample given as floats: the same outputs, counts and state.
+
+        A live node's call at the IMU rate: the compiled Navigator gets its input as one
+        array made from the floats, where the array code of :meth:`process` makes it with
+        half a dozen numpy calls (at 100 Hz, numpy's cost per call on a node's cold caches,
+        5 to 10 us, is most of what a node spends).
+        """
+        if not (self._navigate_compiled and not self.ekf.x.any()):
+            return self.process(
+                [stamp_s], [gyro_rad_s], [accel_m_s2], None if mag_t is None else [mag_t], [static]
+            )
+        assert self._kernels is not None
+        # The kernel's input layout (IN_T, IN_GYRO, IN_ACCEL, IN_MAG, IN_STATIC) in one row.
+        row = [stamp_s, *gyro_rad_s, *accel_m_s2, *(_NAN3 if mag_t is None else mag_t), static]
+        return self._navigate(self._kernels, np.array([row], dtype=np.float64), mag_t is not None)
 
     def _process(
         self,
@@ -725,25 +758,17 @@ class Navigator:
     # --- internals -----------------------------------------------------------------------
 
     def _navigate(
-        self,
-        kernels: filter_kernels.Kernels,
-        t: FloatArray,
-        w: FloatArray,
-        f: FloatArray,
-        m: FloatArray | None,
-        st: npt.NDArray[np.bool_],
+        self, kernels: filter_kernels.Kernels, inp: FloatArray, has_mag: bool
     ) -> NavOutput:
         """:meth:`process` in one compiled call (:func:`filter_kernels.navigate`), with the
-        Navigator's state handed to the kernel and taken back after it."""
+        Navigator's state handed to the kernel and taken back after it.
+
+        ``inp`` (N, IN_SIZE): the samples in the kernel's layout (NaN magnetometer fields
+        without one); ``has_mag``: a magnetometer series was given (``mag_t`` not None).
+        """
         fk = filter_kernels
-        n = t.shape[0]
-        inp = np.empty((n, fk.IN_SIZE))
-        inp[:, fk.IN_T] = t
-        inp[:, fk.IN_GYRO : fk.IN_GYRO + 3] = w
-        inp[:, fk.IN_ACCEL : fk.IN_ACCEL + 3] = f
-        inp[:, fk.IN_MAG : fk.IN_MAG + 3] = math.nan if m is None else m
-        inp[:, fk.IN_STATIC] = st
-        use_mag = m is not None and self.config.mag_heading
+        t = inp[:, fk.IN_T]
+        use_mag = has_mag and self.config.mag_heading
         ns = self._kernel_state(use_mag)
         record = self._epoch_record
         cached = self._kernel_series
@@ -789,8 +814,13 @@ class Navigator:
         if status == fk.STOPPED:
             # A gap longer than the compiled prediction covers: the rest in Python.
             first = int(ns[fk.NS_STOP])
+            left = inp[first:]  # copied apart: the compiled outputs take contiguous arrays
             rest = self._process(
-                t[first:], w[first:], f[first:], None if m is None else m[first:], st[first:]
+                left[:, fk.IN_T].copy(),
+                left[:, fk.IN_GYRO : fk.IN_GYRO + 3].copy(),
+                left[:, fk.IN_ACCEL : fk.IN_ACCEL + 3].copy(),
+                left[:, fk.IN_MAG : fk.IN_MAG + 3].copy() if has_mag else None,
+                left[:, fk.IN_STATIC] != 0.0,
             )
             result = concatenate_outputs(result, rest)
         return result
@@ -886,27 +916,22 @@ class Navigator:
         g = fk.NS_G_CACHE
         self._g_cache = (v[g], v[g + 1], v[g + 2])
         stats = self.stats
-        stats.samples += int(counts[fk.C_SAMPLES])
-        stats.before_start += int(counts[fk.C_BEFORE_START])
-        stats.non_monotonic += int(counts[fk.C_NON_MONOTONIC])
-        stats.non_finite += int(counts[fk.C_NON_FINITE])
-        stats.gaps += int(counts[fk.C_GAPS])
-        stats.mag_unusable += int(counts[fk.C_MAG_UNUSABLE])
-        epochs = int(counts[fk.C_FILTER_STEPS])
+        c = counts.tolist()  # ints; a numpy scalar each would cost more
+        stats.samples += c[fk.C_SAMPLES]
+        stats.before_start += c[fk.C_BEFORE_START]
+        stats.non_monotonic += c[fk.C_NON_MONOTONIC]
+        stats.non_finite += c[fk.C_NON_FINITE]
+        stats.gaps += c[fk.C_GAPS]
+        stats.mag_unusable += c[fk.C_MAG_UNUSABLE]
+        epochs = c[fk.C_FILTER_STEPS]
         stats.filter_steps += epochs
         if epochs:
             r = fk.NS_REC
             self.ekf.adopt_counts(
                 P,
-                {
-                    name: int(counts[fk.C_ACCEPTED + i])
-                    for i, name in enumerate(fk.MEASUREMENT_NAMES)
-                },
-                {
-                    name: int(counts[fk.C_REJECTED + i])
-                    for i, name in enumerate(fk.MEASUREMENT_NAMES)
-                },
-                int(counts[fk.C_LAST_ACCEPTED]),
+                {name: c[fk.C_ACCEPTED + i] for i, name in enumerate(fk.MEASUREMENT_NAMES)},
+                {name: c[fk.C_REJECTED + i] for i, name in enumerate(fk.MEASUREMENT_NAMES)},
+                c[fk.C_LAST_ACCEPTED],
             )
             self._epoch_record = _Epoch(
                 record[0],

@@ -11,6 +11,7 @@ unaided after alignment, as the paper did.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -107,6 +108,7 @@ class NavigationSession:
             raise SessionError(f"cannot navigate from a failed alignment: {result.reason}")
         self.config = config if config is not None else NavSessionConfig()
         self.calibration = calibration if calibration is not None else Calibration()
+        self._uncorrected = tuple(self.calibration.is_identity(s) for s in ("gyro", "accel", "mag"))
         self.result = result
         initial = result.nav_initial_state()
         self.navigator = Navigator(initial, noise, self.config.nav_config())
@@ -158,33 +160,97 @@ class NavigationSession:
             t, gyro, accel = t[keep], gyro[keep], accel[keep]
             mag = None if mag is None else mag[keep]
             n = t.shape[0]
+        # Uncorrected sensors are used as they are (nothing below writes into them).
+        cal, same = self.calibration, self._uncorrected
         with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf rows are dropped below
-            w = self.calibration.apply_gyro(gyro)
-            f = self.calibration.apply_accel(accel)
+            w = gyro if same[0] else cal.apply_gyro(gyro)
+            f = accel if same[1] else cal.apply_accel(accel)
         m: FloatArray | None = None
-        if mag is not None:
-            m = mag.copy()
-            ok = finite_rows(m)
+        if mag is not None and same[2]:
+            m = mag
+        elif mag is not None:
+            ok = finite_rows(mag)
             if ok.all():
-                m = self.calibration.apply_mag(m)
-            elif ok.any():
-                m[ok] = self.calibration.apply_mag(m[ok])
+                m = cal.apply_mag(mag)
+            else:
+                m = mag.copy()
+                if ok.any():
+                    m[ok] = cal.apply_mag(m[ok])
         static = None
         if self._detector is not None:
             # The detector only takes clean, increasing samples; others get no aiding.
-            fine = finite_rows(t, w, f).tolist()
-            increasing: list[int] = []
-            last = self._last_stamp
-            for k, (clean, stamp) in enumerate(zip(fine, t.tolist(), strict=True)):
-                if clean and stamp > last:
-                    increasing.append(k)
-                    last = stamp
-            self._last_stamp = last
-            static = np.zeros(n, dtype=bool)
-            if len(increasing) == n:
+            usable = finite_rows(t, w, f)
+            if (
+                n
+                and usable.all()
+                and t[0] > self._last_stamp
+                and (n == 1 or bool((t[1:] > t[:-1]).all()))
+            ):
+                # All of them: the usual case, and every sample of a live node.
+                self._last_stamp = float(t[-1])
                 _, static = self._detector.update(w, f)
-            elif increasing:
-                _, window_static = self._detector.update(w[increasing], f[increasing])
-                static[increasing] = window_static
+            else:
+                static = self._detector_some(t, w, f, usable)
             self.static_samples += int(np.count_nonzero(static))
         return self.navigator.process(t, w, f, m, static)
+
+    def process_sample(
+        self,
+        stamp_s: float,
+        gyro_rad_s: Sequence[float],
+        accel_m_s2: Sequence[float],
+        mag_t: Sequence[float] | None = None,
+    ) -> NavOutput:
+        """:meth:`process` of one raw sample given as floats: the same outputs, counts and
+        state, for a live node at the IMU rate.
+
+        A clean sample after the last one takes its decisions on floats and reaches the
+        Navigator as floats (:meth:`Navigator.process_sample`); any other goes through
+        :meth:`process`, which drops and counts it. Calibrations are applied to the sample
+        as a one-row array, as :meth:`process` applies them.
+        """
+        cal, same = self.calibration, self._uncorrected
+        gyro, accel = list(gyro_rad_s), list(accel_m_s2)
+        if not (same[0] and same[1]):
+            with np.errstate(invalid="ignore", over="ignore"):
+                if not same[0]:
+                    gyro = cal.apply_gyro([gyro])[0].tolist()
+                if not same[1]:
+                    accel = cal.apply_accel([accel])[0].tolist()
+        if (
+            not stamp_s > self.start_s + SAME_STAMP_S
+            or not all(map(math.isfinite, (stamp_s, *gyro, *accel)))
+            or (self._detector is not None and not stamp_s > self._last_stamp)
+        ):
+            return self.process(
+                [stamp_s], [gyro_rad_s], [accel_m_s2], None if mag_t is None else [mag_t]
+            )
+        mag = None if mag_t is None else list(mag_t)
+        if mag is not None and not same[2] and all(map(math.isfinite, mag)):
+            mag = cal.apply_mag([mag])[0].tolist()
+        static = False
+        if self._detector is not None:
+            self._last_stamp = stamp_s
+            _, window_static = self._detector.update(np.array([gyro]), np.array([accel]))
+            static = bool(window_static[0])
+            self.static_samples += static
+        return self.navigator.process_sample(stamp_s, gyro, accel, mag, static)
+
+    def _detector_some(
+        self, t: FloatArray, w: FloatArray, f: FloatArray, usable: npt.NDArray[np.bool_]
+    ) -> npt.NDArray[np.bool_]:
+        """The detector's flags when some samples are not clean or do not increase: those
+        get False, the others go to the detector."""
+        assert self._detector is not None
+        increasing: list[int] = []
+        last = self._last_stamp
+        for k, (clean, stamp) in enumerate(zip(usable.tolist(), t.tolist(), strict=True)):
+            if clean and stamp > last:
+                increasing.append(k)
+                last = stamp
+        self._last_stamp = last
+        static = np.zeros(t.shape[0], dtype=bool)
+        if increasing:
+            _, window_static = self._detector.update(w[increasing], f[increasing])
+            static[increasing] = window_static
+        return static

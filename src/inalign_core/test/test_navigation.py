@@ -374,6 +374,14 @@ def test_batch_chunks_and_single_steps_give_identical_outputs(
     for k in range(800):
         steps.append(stepper.step(stamps[k], gyro[k], accel[k], mag[k], bool(static[k])))
         bias_after.append(stepper.accel_bias_m_s2)
+    # Samples given as floats, the live node's way.
+    sampler = _moving_navigator(stamps[0], config)
+    samples = [
+        sampler.process_sample(
+            float(stamps[k]), gyro[k].tolist(), accel[k].tolist(), mag[k].tolist(), bool(static[k])
+        )
+        for k in range(800)
+    ]
     # One by one, a sample's accelerometer bias is the Navigator's after it (what the live
     # node publishes with it); in blocks, each sample still gets its own.
     stepped_bias = [s.accel_bias_m_s2[0] for s in steps if s is not None]
@@ -387,6 +395,10 @@ def test_batch_chunks_and_single_steps_give_identical_outputs(
         np.testing.assert_array_equal(joined, getattr(whole, name))
         stepped = np.concatenate([getattr(s, name) for s in steps if s is not None])
         np.testing.assert_array_equal(stepped, getattr(whole, name)[:800])
+        sampled = np.concatenate([getattr(s, name) for s in samples])
+        np.testing.assert_array_equal(sampled, getattr(whole, name)[:800])
+    assert sampler.stats == stepper.stats
+    np.testing.assert_array_equal(sampler.covariance, stepper.covariance)
 
 
 def test_covariance_published_between_epochs_while_moving_follows_the_imu_rate_filter() -> None:

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
+import pytest
 
+from inalign_core import strapdown
 from inalign_core.alignment import Aligner, AlignerConfig
-from inalign_core.imu import NoiseModel
+from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.pipeline import SAME_STAMP_S, NavigationSession, NavSessionConfig
 from inalign_core.simulate import make_scenario, simulate
 
@@ -48,3 +51,83 @@ def test_the_alignments_last_sample_is_ignored_even_a_float_step_later() -> None
     )
     np.testing.assert_array_equal(out.stamp_s, sim.stamps[k + 1 : k + 3])
     assert session.navigator.stats.before_start == 3
+
+
+@pytest.fixture(params=["python", "compiled"])
+def code(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The sessions of the test run the numpy code or the compiled kernels."""
+    try:
+        if not strapdown.use_compiled(request.param) and request.param == "compiled":
+            pytest.skip("numba is not installed")
+        yield request.param
+    finally:
+        strapdown.use_compiled("auto")
+
+
+@pytest.mark.parametrize("mode", ["full", "coarse"])
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_samples_given_as_floats_navigate_as_blocks_of_one(
+    mode: str, calibrated: bool, code: str
+) -> None:
+    scenario = make_scenario("static-pendulum", duration_s=20.0, rest_s=12.0)
+    sim = simulate(scenario, imu="gx2", seed=3)
+    lat = math.radians(scenario.lat_deg)
+    noise = NoiseModel.gx2()
+    aligner = Aligner(
+        AlignerConfig(lat_rad=lat, h_m=scenario.height_m, min_static_s=5.0, max_static_s=8.0),
+        noise,
+    )
+    result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    assert result is not None and result.aligned
+    calibration = (
+        Calibration(
+            gyro_bias_rad_s=np.array([1e-4, -2e-4, 3e-4]),
+            accel_matrix=np.array([[1.001, 0.002, 0.0], [0.0, 0.999, 0.001], [0.0, 0.0, 1.0]]),
+            mag_hard_iron_t=np.array([1e-6, 0.0, -2e-6]),
+        )
+        if calibrated
+        else None
+    )
+    config = NavSessionConfig(mode=mode, lat_rad=lat, h_m=scenario.height_m)
+    blocks, floats = (NavigationSession(result, noise, calibration, config) for _ in range(2))
+    k0 = int(np.searchsorted(sim.stamps, result.window_end_s)) - 2  # the last two, and the end
+    t = sim.stamps[k0 : k0 + 900].copy()
+    w = sim.gyro_rad_s[k0 : k0 + 900].copy()
+    f = sim.accel_m_s2[k0 : k0 + 900].copy()
+    m = sim.mag_t[k0 : k0 + 900].copy()
+    w[100, 1] = np.nan  # dropped
+    f[200, 2] = np.inf
+    t[300] = t[299]  # a stamp that does not increase
+    t[400:] += 0.5  # a gap
+    m[500:520] = np.nan  # no magnetometer
+    m[600, 0] = np.nan
+    for k in range(t.shape[0]):
+        mag = None if 700 <= k < 710 else m[k]
+        expected = blocks.process(
+            t[k : k + 1], w[k : k + 1], f[k : k + 1], None if mag is None else m[k : k + 1]
+        )
+        got = floats.process_sample(
+            float(t[k]), w[k].tolist(), f[k].tolist(), None if mag is None else mag.tolist()
+        )
+        for name in (
+            "stamp_s",
+            "q_enu_flu",
+            "pos_enu_m",
+            "vel_body_m_s",
+            "pose_cov",
+            "twist_cov",
+            "accel_bias_m_s2",
+        ):
+            np.testing.assert_array_equal(
+                getattr(got, name), getattr(expected, name), err_msg=f"{name} at {k}"
+            )
+    assert floats.navigator.stats == blocks.navigator.stats
+    assert floats.static_samples == blocks.static_samples
+    if mode == "full":
+        assert 0 < floats.static_samples < t.shape[0]
+    stats = floats.navigator.stats
+    assert stats.before_start == 3 and stats.non_finite == 2 and stats.non_monotonic == 1
+    np.testing.assert_array_equal(floats.navigator.covariance, blocks.navigator.covariance)
+    np.testing.assert_array_equal(
+        floats.navigator.gyro_bias_rad_s, blocks.navigator.gyro_bias_rad_s
+    )
