@@ -29,7 +29,6 @@ from std_srvs.srv import Trigger
 from inalign_core.alignment import Aligner, AlignmentResult, AlignmentState, compass_heading_deg
 from inalign_core.imu import Calibration
 from inalign_core.rotation import quat_to_euler
-from inalign_core.types import FloatArray
 from inalign_nodes import params
 from inalign_nodes.conversions import (
     alignment_row,
@@ -105,7 +104,9 @@ class AlignmentNode(Node):
 
     # ---------------------------------------------------------------------------- input
 
-    def _on_imu(self, stamp: float, gyro: FloatArray, accel: FloatArray, frame_id: str) -> None:
+    def _on_imu(
+        self, stamp: float, gyro: Sequence[float], accel: Sequence[float], frame_id: str
+    ) -> None:
         self.imu_messages += 1
         self._last_input = time.monotonic()
         if stamp < self._newest - JUMP_BACK_S:
@@ -121,7 +122,7 @@ class AlignmentNode(Node):
             self.after_result += 1
             return
         self.frame_id = frame_id
-        result = self.aligner.add([stamp], gyro[None, :], accel[None, :], mag[None, :])
+        result = self.aligner.add([stamp], [gyro], [accel], [mag])
         if result is not None:
             self._on_result(result)
 

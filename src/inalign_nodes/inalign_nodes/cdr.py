@@ -114,16 +114,21 @@ def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.N
     return out
 
 
-def encode_one(lay: Layout, stamp_s: float, values: FloatArray) -> bytes:
+def encode_one(lay: Layout, stamp_s: float, values: Sequence[float]) -> bytes:
     """One message as :func:`encode` serialises it (the same bytes), for a live node.
 
-    ``values`` (lay.doubles,) float64; one message packed with a few bytes operations
+    ``values``: the lay.doubles floats; one message packed with a few bytes operations
     instead of the dozen array operations of the block encoder.
     """
     sec, nsec = divmod(nanoseconds(stamp_s), 1_000_000_000)
     return b"".join(
-        (_ENCAPSULATION_LE, _STAMP.pack(sec, nsec), lay.prefix, values.astype("<f8").tobytes())
+        (_ENCAPSULATION_LE, _STAMP.pack(sec, nsec), lay.prefix, _doubles(lay.doubles).pack(*values))
     )
+
+
+@functools.lru_cache(maxsize=16)
+def _doubles(n: int) -> struct.Struct:
+    return struct.Struct(f"<{n}d")
 
 
 def decode(

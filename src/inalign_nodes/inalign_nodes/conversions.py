@@ -14,6 +14,7 @@ stamp the end of the static window, the frame id the IMU frame.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -175,10 +176,102 @@ def navigation_imu_rows(
     effect at it (the same whether the samples came one by one or in blocks), with the noise
     model's white-noise variance at ``rate_hz`` (1 Hz at least).
     """
-    nav = session.navigator
-    accel = session.calibration.apply_accel(f_raw[np.searchsorted(t, out.stamp_s)])
-    accel_var = float(nav.noise.accel_vrw_m_s_sqrt_s.max() ** 2) * max(rate_hz, 1.0)
-    return imu_data_rows(out, accel - out.accel_bias_m_s2, accel_var)
+    accel = _calibrated_accel(out, session, t, f_raw)
+    return imu_data_rows(out, accel - out.accel_bias_m_s2, accel_variance(session, rate_hz))
+
+
+def accel_variance(session: NavigationSession, rate_hz: float) -> float:
+    """imu/data's accelerometer variance: the noise model's white noise at ``rate_hz`` (1 Hz
+    at least)."""
+    return float(session.navigator.noise.accel_vrw_m_s_sqrt_s.max() ** 2) * max(rate_hz, 1.0)
+
+
+def _calibrated_accel(
+    out: NavOutput, session: NavigationSession, t: FloatArray, f_raw: FloatArray
+) -> FloatArray:
+    """The calibrated reading of each output's own sample."""
+    used = f_raw if len(out) == t.shape[0] else f_raw[np.searchsorted(t, out.stamp_s)]
+    return session.calibration.apply_accel(used)
+
+
+# The rotation block (rows and columns 3..5) of a 6x6 covariance, row-major: flat indices.
+_ROTATION_BLOCK = (21, 22, 23, 27, 28, 29, 33, 34, 35)
+
+
+def is_identity_mounting(q_base_imu: FloatArray) -> bool:
+    return bool(q_base_imu.tolist() == [1.0, 0.0, 0.0, 0.0])
+
+
+def odometry_values(out: NavOutput, q_base_imu: FloatArray) -> list[list[float]]:
+    """The rows of :func:`odometry_rows` as lists of floats, the same numbers.
+
+    What a live node publishes, a few outputs at a time: numpy's per-call cost, paid a few
+    dozen times for each sample by the array code, is most of a node's CPU time at 100 Hz
+    (measured: 130 us against 55 us for one odometry message on a node's cold caches).
+    A mounting rotation takes the array code.
+    """
+    if not is_identity_mounting(q_base_imu):
+        rows: list[list[float]] = odometry_rows(out, q_base_imu).tolist()
+        return rows
+    n = len(out)
+    q = out.q_enu_flu.tolist()
+    fields = zip(
+        out.pos_enu_m.tolist(),
+        q,
+        out.pose_cov.reshape(n, 36).tolist(),
+        out.vel_body_m_s.tolist(),
+        out.omega_body_rad_s.tolist(),
+        out.twist_cov.reshape(n, 36).tolist(),
+        strict=True,
+    )
+    return [
+        [*pos, qk[1], qk[2], qk[3], qk[0], *pose, *vel, *omega, *twist]
+        for pos, qk, pose, vel, omega, twist in fields
+    ]
+
+
+def navigation_imu_values(
+    out: NavOutput,
+    session: NavigationSession,
+    t: Sequence[float] | FloatArray,
+    f_raw: Sequence[Sequence[float]] | FloatArray,
+    accel_var: float,
+) -> list[list[float]]:
+    """The rows of :func:`navigation_imu_rows` as lists of floats, the same numbers (see
+    :func:`odometry_values`); ``accel_var`` as :func:`accel_variance` gives it."""
+    n = len(out)
+    if n != len(t):
+        t_arr = np.asarray(t, dtype=np.float64)
+        f_arr = np.asarray(f_raw, dtype=np.float64)
+        rows: list[list[float]] = imu_data_rows(
+            out, _calibrated_accel(out, session, t_arr, f_arr) - out.accel_bias_m_s2, accel_var
+        ).tolist()
+        return rows
+    if not session.calibration.is_identity("accel"):
+        accel = session.calibration.apply_accel(f_raw).tolist()
+    elif isinstance(f_raw, np.ndarray):
+        accel = f_raw.tolist()
+    else:
+        accel = [list(a) for a in f_raw]
+    fields = zip(
+        out.q_enu_flu.tolist(),
+        out.pose_cov.reshape(n, 36).tolist(),
+        out.omega_body_rad_s.tolist(),
+        out.twist_cov.reshape(n, 36).tolist(),
+        accel,
+        out.accel_bias_m_s2.tolist(),
+        strict=True,
+    )
+    rows = []
+    for q, pose, omega, twist, a, bias in fields:
+        row = [q[1], q[2], q[3], q[0]]
+        row += [pose[i] for i in _ROTATION_BLOCK]
+        row += omega
+        row += [twist[i] for i in _ROTATION_BLOCK]
+        row += (a[0] - bias[0], a[1] - bias[1], a[2] - bias[2])
+        row += (accel_var, 0.0, 0.0, 0.0, accel_var, 0.0, 0.0, 0.0, accel_var)
+        rows.append(row)
+    return rows
 
 
 def fill(message: Any, row: npt.ArrayLike) -> Any:

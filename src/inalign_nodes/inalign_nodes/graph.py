@@ -25,7 +25,13 @@ from rclpy.utilities import try_shutdown
 from gx2_driver.device import Gx2ConfigError
 from gx2_driver.node import Gx2Node
 from inalign_nodes.alignment_node import AlignmentNode
-from inalign_nodes.node_support import CONFIG_ERRORS, init_ros, make_executor, spin
+from inalign_nodes.node_support import (
+    CONFIG_ERRORS,
+    freeze_start_up,
+    init_ros,
+    make_executor,
+    spin,
+)
 from inalign_nodes.strapdown_node import StrapdownNode
 
 STARTUP_ERRORS: tuple[type[BaseException], ...] = (Gx2ConfigError, *CONFIG_ERRORS)
@@ -53,6 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         driver_thread = threading.Thread(
             target=spin, args=(driver_executor, stop), name="gx2-executor", daemon=True
         )
+        freeze_start_up()
         driver_thread.start()
         spin(filter_executor, stop)
     except KeyboardInterrupt:

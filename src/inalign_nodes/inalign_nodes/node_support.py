@@ -9,6 +9,7 @@ subscriptions by deciding on stamps (see :class:`MagPairing`).
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import signal
@@ -74,7 +75,7 @@ DIAGNOSTICS_PERIOD_S = 1.0
 JUMP_BACK_S = 1.0
 # How often a spinning executable looks whether Ctrl-C was pressed, s.
 STOP_POLL_S = 0.1
-NAN3 = np.full(3, np.nan)
+NAN3 = (math.nan, math.nan, math.nan)
 
 
 # --------------------------------------------------------------------------------------------
@@ -179,6 +180,10 @@ class ParameterUpdates:
 # Magnetometer samples to IMU samples
 
 
+# A magnetometer sample: the field (3 floats), tesla.
+Field = Sequence[float]
+
+
 class MagPairing:
     """Attaches each magnetometer sample to the first IMU sample stamped after it.
 
@@ -194,25 +199,25 @@ class MagPairing:
     """
 
     def __init__(self, limit: int = 256) -> None:
-        self._pending: deque[tuple[float, FloatArray]] = deque(maxlen=limit)
+        self._pending: deque[tuple[float, Field]] = deque(maxlen=limit)
         self.received = 0
         self.attached = 0
 
-    def add(self, stamp_s: float, field_t: FloatArray) -> None:
-        """A magnetometer sample (stamp s, (3,) tesla) waiting for its IMU sample."""
+    def add(self, stamp_s: float, field_t: Field) -> None:
+        """A magnetometer sample (stamp s, 3 floats in tesla) waiting for its IMU sample."""
         self.received += 1
         self._pending.append((stamp_s, field_t))
 
-    def take(self, imu_stamp_s: float) -> FloatArray:
-        """The (3,) field for an IMU sample: the newest pending one stamped before it, or NaN.
+    def take(self, imu_stamp_s: float) -> Field:
+        """The field for an IMU sample: the newest pending one stamped before it, or NaNs.
 
         Pending samples stamped before the IMU sample are used up (the newest wins); those
         stamped at or after it wait for a later IMU sample.
         """
         if not self._pending:
             return NAN3
-        best: tuple[float, FloatArray] | None = None
-        later: list[tuple[float, FloatArray]] = []
+        best: tuple[float, Field] | None = None
+        later: list[tuple[float, Field]] = []
         for stamp, value in self._pending:
             if stamp < imu_stamp_s:
                 if best is None or stamp >= best[0]:
@@ -322,6 +327,14 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
     return stop
 
 
+def freeze_start_up() -> None:
+    """Take the objects made until now (modules, compiled kernels, nodes) out of the garbage
+    collector's passes: they stay for the life of the process, and a full pass over them
+    takes 12-17 ms of a running node (about 40,000 objects in the strapdown node)."""
+    gc.collect()
+    gc.freeze()
+
+
 def make_executor(context: Context | None = None) -> Executor:
     """The executor of the filter nodes: rclpy's events executor where it exists.
 
@@ -370,6 +383,7 @@ def run_nodes(
         executor = make_executor()
         for node in nodes:
             executor.add_node(node)
+        freeze_start_up()
         spin(executor, stop)
         executor.shutdown()
     except KeyboardInterrupt:
@@ -381,8 +395,8 @@ def run_nodes(
     return 0
 
 
-# (stamp s, gyro (3,) rad/s, accel (3,) m/s², frame id) of an imu/data_raw message.
-ImuCallback = Callable[[float, FloatArray, FloatArray, str], None]
+# (stamp s, gyro (3 floats) rad/s, accel (3 floats) m/s², frame id) of an imu/data_raw message.
+ImuCallback = Callable[[float, Sequence[float], Sequence[float], str], None]
 
 
 def subscribe_sensors(node: Node, on_imu: ImuCallback, mag: MagPairing, events: QosEvents) -> None:
@@ -402,13 +416,13 @@ def subscribe_sensors(node: Node, on_imu: ImuCallback, mag: MagPairing, events: 
         if decoded is None:
             decoded = _deserialised(raw, Imu)
         stamp, v, frame_id = decoded
-        on_imu(stamp, np.array(v[13:16]), np.array(v[25:28]), frame_id)
+        on_imu(stamp, v[13:16], v[25:28], frame_id)
 
     def mag_raw(raw: bytes) -> None:
         decoded = mag_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, MagneticField)
-        mag.add(decoded[0], np.array(decoded[1][0:3]))
+        mag.add(decoded[0], decoded[1][0:3])
 
     subscription = events.subscription
     node.create_subscription(

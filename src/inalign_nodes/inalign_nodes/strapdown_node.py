@@ -32,9 +32,10 @@ from inalign_core.pipeline import NavigationSession, NavSessionConfig
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
 from inalign_nodes.conversions import (
+    accel_variance,
     mounting_quaternion,
-    navigation_imu_rows,
-    odometry_rows,
+    navigation_imu_values,
+    odometry_values,
     result_from_row,
     row_of,
     stamp_seconds,
@@ -60,7 +61,8 @@ NAVIGATING = "navigating"
 RATE_SAMPLES = 21
 STALE_INPUT_S = 2.0
 
-Sample = tuple[float, FloatArray, FloatArray, FloatArray]
+# stamp s, gyro rad/s, accel m/s², magnetic field T (NaN without one): floats.
+Sample = tuple[float, Sequence[float], Sequence[float], Sequence[float]]
 
 
 class RateEstimate:
@@ -70,7 +72,7 @@ class RateEstimate:
         self._stamps: list[float] = []
         self.rate_hz: float | None = None
 
-    def add(self, stamp: float, gyro: FloatArray, accel: FloatArray) -> None:
+    def add(self, stamp: float, gyro: Sequence[float], accel: Sequence[float]) -> None:
         if self.rate_hz is not None:
             return
         usable = (
@@ -117,6 +119,7 @@ class StrapdownNode(Node):
         self.resets = 0
         self.published = 0
         self.last_pose_cov: FloatArray | None = None
+        self._accel_var = math.nan
         self._growth: tuple[float, float] | None = None
         self._growth_rate = math.nan
         self._frame_warned = False
@@ -153,7 +156,9 @@ class StrapdownNode(Node):
 
     # ---------------------------------------------------------------------------- input
 
-    def _on_imu(self, stamp: float, gyro: FloatArray, accel: FloatArray, frame_id: str) -> None:
+    def _on_imu(
+        self, stamp: float, gyro: Sequence[float], accel: Sequence[float], frame_id: str
+    ) -> None:
         self.imu_messages += 1
         self._last_input = time.monotonic()
         if stamp < self._newest - JUMP_BACK_S:
@@ -172,8 +177,14 @@ class StrapdownNode(Node):
             self.buffer.popleft()
             if self.session is None:
                 self.discarded_waiting += 1
-        if self.session is not None:
-            self._navigate([(stamp, gyro, accel, mag)])
+        session = self.session
+        if session is not None:
+            # One sample as floats, the way with the fewest numpy calls (most of the node's
+            # time at 100 Hz); the same outputs as a block of one.
+            with np.errstate(invalid="ignore", over="ignore"):
+                out = session.process_sample(stamp, gyro, accel, mag)
+            if len(out):
+                self._publish(out, (stamp,), (accel,))
         elif self._pending is not None and self.rate.rate_hz is not None:
             self._start(self._pending)
 
@@ -217,6 +228,7 @@ class StrapdownNode(Node):
             self.get_logger().error(f"cannot navigate from alignment/result: {error}")
             self.session = None
             return
+        self._accel_var = accel_variance(self.session, self.rate.rate_hz or 1.0)
         self.last_pose_cov = None
         self._growth = None
         self._growth_rate = math.nan
@@ -245,21 +257,26 @@ class StrapdownNode(Node):
         if len(out):
             self._publish(out, t, f)
 
-    def _publish(self, out: NavOutput, t: FloatArray, f: FloatArray) -> None:
+    def _publish(
+        self,
+        out: NavOutput,
+        t: Sequence[float] | FloatArray,
+        f: Sequence[Sequence[float]] | FloatArray,
+    ) -> None:
         session = self.session
         assert session is not None
         # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
         # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
         # what the latency is measured on.
         odom_layout = cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame)
-        odom = odometry_rows(out, self.q_base_imu)
+        odom = odometry_values(out, self.q_base_imu)
         stamps = out.stamp_s.tolist()
-        for stamp, row in zip(stamps, odom, strict=True):
-            self.pub_odom.publish(cdr.encode_one(odom_layout, stamp, row))
+        for stamp, values in zip(stamps, odom, strict=True):
+            self.pub_odom.publish(cdr.encode_one(odom_layout, stamp, values))
         imu_layout = cdr.layout(cdr.IMU_TYPE, self.frame_id)
-        imu = navigation_imu_rows(out, session, t, f, self.rate.rate_hz or 1.0)
-        for stamp, row in zip(stamps, imu, strict=True):
-            self.pub_imu.publish(cdr.encode_one(imu_layout, stamp, row))
+        imu = navigation_imu_values(out, session, t, f, self._accel_var)
+        for stamp, values in zip(stamps, imu, strict=True):
+            self.pub_imu.publish(cdr.encode_one(imu_layout, stamp, values))
         self.published += len(out)
         self.last_pose_cov = out.pose_cov[-1]
 

@@ -1,12 +1,27 @@
-"""odometry/ins rows: the pose of base_link and the twist in base_link for a mounting rotation."""
+"""odometry/ins and imu/data rows: the mounting rotation, and the lists a live node publishes."""
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
+import numpy as np
+import pytest
+
+from inalign_core.alignment import Aligner, AlignerConfig
+from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.navigation import NavOutput
+from inalign_core.pipeline import NavigationSession, NavSessionConfig
 from inalign_core.rotation import quat_from_xyzw, quat_multiply, quat_normalize, quat_to_dcm
-from inalign_nodes.conversions import mounting_quaternion, odometry_rows
+from inalign_core.simulate import make_scenario, simulate
+from inalign_core.types import FloatArray
+from inalign_nodes.conversions import (
+    accel_variance,
+    mounting_quaternion,
+    navigation_imu_rows,
+    navigation_imu_values,
+    odometry_rows,
+    odometry_values,
+)
 
 
 def _output(n: int = 4) -> NavOutput:
@@ -64,3 +79,53 @@ def test_the_identity_mounting_shortcut_equals_the_rotation_it_skips() -> None:
     np.testing.assert_array_equal(
         quat_multiply(out.q_enu_flu, [1.0, 0.0, 0.0, 0.0]), quat_from_xyzw(fast[:, 3:7])
     )
+
+
+def _session_outputs(
+    calibration: Calibration, bad_sample: bool
+) -> tuple[NavigationSession, FloatArray, FloatArray, NavOutput]:
+    """A session after a simulated alignment and the outputs of its next 60 raw samples."""
+    scenario = make_scenario("static-pendulum", duration_s=14.0, rest_s=12.0)
+    sim = simulate(scenario, imu="gx2", seed=4)
+    lat = math.radians(scenario.lat_deg)
+    noise = NoiseModel.gx2()
+    aligner = Aligner(
+        AlignerConfig(lat_rad=lat, h_m=scenario.height_m, min_static_s=5.0, max_static_s=8.0),
+        noise,
+    )
+    result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    assert result is not None and result.aligned and result.window_end_s is not None
+    session = NavigationSession(
+        result, noise, calibration, NavSessionConfig(lat_rad=lat, h_m=scenario.height_m)
+    )
+    k = int(np.searchsorted(sim.stamps, result.window_end_s)) + 1
+    t = sim.stamps[k : k + 60].copy()
+    f = sim.accel_m_s2[k : k + 60].copy()
+    if bad_sample:
+        f[7] = np.nan  # dropped: the outputs are a subset of the samples
+    out = session.process(t, sim.gyro_rad_s[k : k + 60], f, sim.mag_t[k : k + 60])
+    assert len(out) == len(t) - int(bad_sample)
+    return session, t, f, out
+
+
+@pytest.mark.parametrize("bad_sample", [False, True])
+@pytest.mark.parametrize("calibrated", [False, True])
+def test_the_list_messages_hold_the_numbers_of_the_array_rows(
+    calibrated: bool, bad_sample: bool
+) -> None:
+    calibration = (
+        Calibration(
+            accel_bias_m_s2=np.array([0.01, -0.02, 0.03]),
+            accel_matrix=np.array([[1.001, 0.002, 0.0], [0.0, 0.999, 0.001], [0.0, 0.0, 1.0]]),
+        )
+        if calibrated
+        else Calibration()
+    )
+    session, t, f, out = _session_outputs(calibration, bad_sample)
+    rate_hz = 100.0
+    imu = navigation_imu_values(out, session, t, f, accel_variance(session, rate_hz))
+    np.testing.assert_array_equal(np.array(imu), navigation_imu_rows(out, session, t, f, rate_hz))
+    for q_base_imu in (np.array([1.0, 0.0, 0.0, 0.0]), mounting_quaternion([0.0, 180.0, 30.0])):
+        odom = odometry_values(out, q_base_imu)
+        np.testing.assert_array_equal(np.array(odom), odometry_rows(out, q_base_imu))
+        assert all(type(v) is float for row in odom for v in row)
