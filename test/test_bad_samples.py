@@ -262,6 +262,9 @@ def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
     assert values["mag_messages"] == "0"
     harness.spin_for(0.2)
     assert harness.results == []
+    # Failed: it no longer listens to imu/mag, until a restart.
+    assert values["listening_to_mag"] == "False"
+    assert harness.spin_until(lambda: harness.pub_mag.get_subscription_count() == 0)
 
     # alignment/restart starts over; with the magnetometer back it aligns.
     client = harness.feeder.create_client(Trigger, "alignment/restart")
@@ -270,9 +273,15 @@ def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
     assert future.result().success
     _, values = harness.status(harness.alignment)
     assert values["state"] == "waiting_for_rest" and values["samples"] == "0"
+    assert values["listening_to_mag"] == "True"
+    assert harness.spin_until(lambda: harness.pub_mag.get_subscription_count() == 1)
     later = Samples(clean.t + 10.0, clean.w, clean.f, clean.m)
     harness.feed(later)
     assert harness.spin_until(lambda: bool(harness.results))
+    # The magnetometer subscribed again pairs as before (the heading is the same).
+    _assert_same_result(harness.results[0], _reference(_consumed(later)))
+    _, values = harness.status(harness.alignment)
+    assert values["listening_to_mag"] == "False"
 
 
 def _result_message(result: AlignmentResult) -> Imu:
@@ -330,3 +339,4 @@ def test_strapdown_skips_bad_samples_and_resets_when_time_jumps_back(
     assert h.spin_until(future.done) and future.result().success
     _, values = h.status(strapdown)
     assert values["state"] == "waiting_for_alignment"
+

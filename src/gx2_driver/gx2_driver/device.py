@@ -726,32 +726,39 @@ class Gx2Device:
                 self._emit("gap", "warn", f"{cycles - 1} cycle(s) missing before this record")
         self._last_dev_ticks = total_ticks
         dt = self._period_s
+        # In floats until the sample's arrays: a dozen fewer numpy calls per record (their
+        # fixed cost is most of the reader's time at 100 Hz); the same products.
+        g = p.STANDARD_GRAVITY_M_S2
         if rec.accel_g is not None and rec.gyro_rad_s is not None:
-            accel = rec.accel_g * p.STANDARD_GRAVITY_M_S2
-            gyro = rec.gyro_rad_s
+            ax, ay, az = rec.accel_g.tolist()
+            accel = [ax * g, ay * g, az * g]
+            gyro = rec.gyro_rad_s.tolist()
         elif rec.delta_velocity_g_s is not None and rec.delta_angle_rad is not None:
-            accel = rec.delta_velocity_g_s * (p.STANDARD_GRAVITY_M_S2 / dt)
-            gyro = rec.delta_angle_rad / dt
+            per_s = g / dt
+            accel = [v * per_s for v in rec.delta_velocity_g_s.tolist()]
+            gyro = [v / dt for v in rec.delta_angle_rad.tolist()]
         else:  # not reachable for the streamable records
             return None
-        # A sum is finite when every term is (float32 readings cannot overflow it).
-        if not math.isfinite(float(accel.sum()) + float(gyro.sum())):
+        if not all(map(math.isfinite, (*accel, *gyro))):
             self._invalid_samples += 1
             self._emit("invalid_sample", "warn", f"non-finite accel/gyro at ticks {rec.ticks}")
             return None
-        mag_t: FloatArray | None = None
+        mag: list[float] | None = None
         mag_invalid = False
         if rec.mag_gauss is not None:
-            if math.isfinite(float(rec.mag_gauss.sum())):
-                mag_t = rec.mag_gauss * p.TESLA_PER_GAUSS
+            gauss = rec.mag_gauss.tolist()
+            if all(map(math.isfinite, gauss)):
+                mag = [v * p.TESLA_PER_GAUSS for v in gauss]
             else:
                 mag_invalid = True
                 self._mag_invalid += 1
         orientation: FloatArray | None = None
         if self.use_enu_frame:
-            accel, gyro = frd_to_flu(accel), frd_to_flu(gyro)
-            if mag_t is not None:
-                mag_t = frd_to_flu(mag_t)
+            # Forward-right-down to forward-left-up: y and z change sign (frames.frd_to_flu).
+            accel = [accel[0], -accel[1], -accel[2]]
+            gyro = [gyro[0], -gyro[1], -gyro[2]]
+            if mag is not None:
+                mag = [mag[0], -mag[1], -mag[2]]
             if rec.m_matrix is not None and np.all(np.isfinite(rec.m_matrix)):
                 orientation = q_enu_flu_from_m(rec.m_matrix)
         elif rec.m_matrix is not None and np.all(np.isfinite(rec.m_matrix)):
@@ -764,9 +771,9 @@ class Gx2Device:
         return Gx2Sample(
             stamp=stamp,
             record=rec.command,
-            accel_m_s2=accel,
-            gyro_rad_s=gyro,
-            mag_t=mag_t,
+            accel_m_s2=np.array(accel),
+            gyro_rad_s=np.array(gyro),
+            mag_t=None if mag is None else np.array(mag),
             mag_invalid=mag_invalid,
             orientation=orientation,
             ticks=rec.ticks,

@@ -231,8 +231,7 @@ class NavigationSession:
         static = False
         if self._detector is not None:
             self._last_stamp = stamp_s
-            _, window_static = self._detector.update(np.array([gyro]), np.array([accel]))
-            static = bool(window_static[0])
+            static = self._detector.update_one(gyro, accel)
             self.static_samples += static
         return self.navigator.process_sample(stamp_s, gyro, accel, mag, static)
 

@@ -49,6 +49,7 @@ identical statistics and decisions for any chunking of the same samples.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -471,6 +472,8 @@ class WindowDecision:
         self._w = config.window
         self._gyro_tail = np.empty((0, 3))
         self._accel_tail = np.empty((0, 3))
+        # update_one's newest window, (W, 3) each, while it holds the tails (see there).
+        self._window_arrays: tuple[FloatArray, FloatArray, FloatArray] | None = None
         # The compiled statistic when chosen (strapdown.use_compiled), with its settings.
         self._kernels = filter_kernels.load() if strapdown.compiled_chosen() else None
         bias = np.broadcast_to(np.asarray(config.gyro_bias_rad_s, dtype=np.float64), (3,))
@@ -494,6 +497,7 @@ class WindowDecision:
         k = gyro_rad_s.shape[0]
         if not k:
             return np.empty(0), np.zeros(0, dtype=bool)
+        self._window_arrays = None  # the tails below are new arrays
         w = self._w
         gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
         accel = np.concatenate((self._accel_tail, accel_m_s2))
@@ -513,6 +517,30 @@ class WindowDecision:
         with np.errstate(invalid="ignore"):
             window_static = statistic < self.config.threshold
         return statistic, window_static
+
+    def update_one(self, gyro_rad_s: Sequence[float], accel_m_s2: Sequence[float]) -> bool:
+        """:meth:`update` of one sample given as floats: ``T < γ`` of its window (False
+        before the first full window), the same decision.
+
+        Once a window is full and the statistic compiled, the newest window stays in two
+        arrays that the next sample shifts along: five numpy calls a sample where
+        :meth:`update` makes a dozen.
+        """
+        w = self._w
+        if self._kernels is None or self._gyro_tail.shape[0] != w - 1:
+            _, window_static = self.update(np.array([gyro_rad_s]), np.array([accel_m_s2]))
+            return bool(window_static[0])
+        if self._window_arrays is None:
+            gyro, accel = np.empty((w, 3)), np.empty((w, 3))
+            gyro[:-1], accel[:-1] = self._gyro_tail, self._accel_tail
+            self._window_arrays = (gyro, accel, np.empty(1))
+        gyro, accel, stat = self._window_arrays
+        gyro[-1], accel[-1] = gyro_rad_s, accel_m_s2
+        self._kernels.glrt_windows(gyro, accel, self._kernel_config, stat)
+        gyro[:-1], accel[:-1] = gyro[1:], accel[1:]  # numpy copies overlapping rows safely
+        # The tails are the window's first W - 1 rows now (update() copies them).
+        self._gyro_tail, self._accel_tail = gyro[:-1], accel[:-1]
+        return bool(stat[0] < self.config.threshold)
 
 
 class StreamingStaticDetector:

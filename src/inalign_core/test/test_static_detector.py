@@ -18,6 +18,7 @@ from inalign_core.static_detector import (
     StaticDetection,
     StaticDetectorError,
     StreamingStaticDetector,
+    WindowDecision,
     detect_static,
     glrt_statistic,
     glrt_threshold,
@@ -227,6 +228,37 @@ def test_streaming_gives_the_batch_decisions_for_any_chunking() -> None:
     for chunks in chunkings:
         got = stream(cfg, sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, [int(c) for c in chunks])
         assert_identical(got, batch)
+
+
+@pytest.mark.parametrize("code", ["python", "compiled"])
+def test_samples_as_floats_get_the_decisions_of_blocks(code: str) -> None:
+    from inalign_core import strapdown
+
+    sim = simulate.simulate(simulate.make_scenario("stop-and-go", duration_s=30.0), "gx2", seed=3)
+    cfg = GlrtConfig.from_noise_model(NoiseModel.gx2(), sim.scenario.rate_hz)
+    try:
+        if not strapdown.use_compiled(code) and code == "compiled":
+            pytest.skip("numba is not installed")
+        statistic, whole = WindowDecision(cfg).update(sim.gyro_rad_s, sim.accel_m_s2)
+        mixed = WindowDecision(cfg)
+        got: list[bool] = []
+        k = 0
+        # One by one through the first window and beyond, a block in between (its statistics
+        # show the windows the samples before left), one by one on, a block again.
+        for size in [1] * (cfg.window + 30) + [57] + [1] * 400 + [50]:
+            if size == 1:
+                got.append(mixed.update_one(sim.gyro_rad_s[k].tolist(), sim.accel_m_s2[k].tolist()))
+            else:
+                block, flags = mixed.update(
+                    sim.gyro_rad_s[k : k + size], sim.accel_m_s2[k : k + size]
+                )
+                np.testing.assert_array_equal(block, statistic[k : k + size])
+                got.extend(flags)
+            k += size
+    finally:
+        strapdown.use_compiled("auto")
+    assert 0 < sum(got) < len(got)
+    np.testing.assert_array_equal(got, whole[:k])
 
 
 def test_streaming_reports_a_rest_as_soon_as_it_lasts_the_minimum() -> None:

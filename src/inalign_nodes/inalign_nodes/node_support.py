@@ -38,6 +38,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
@@ -399,38 +400,76 @@ def run_nodes(
 ImuCallback = Callable[[float, Sequence[float], Sequence[float], str], None]
 
 
-def subscribe_sensors(node: Node, on_imu: ImuCallback, mag: MagPairing, events: QosEvents) -> None:
+class SensorSubscriptions:
     """imu/mag, then imu/data_raw, with sensor-data QoS (the order matters: see MagPairing).
 
-    Magnetometer samples go to ``mag``, for ``on_imu`` to take with its IMU sample.
+    Magnetometer samples go to ``mag``, for ``on_imu`` to take with its IMU sample. A node
+    that needs no magnetometer for a while stops listening to it (:meth:`stop_mag`): each
+    message costs the driver a delivery and the node a wake-up.
 
     The messages are taken serialised and decoded by :class:`inalign_nodes.cdr.MessageDecoder`
     (the layout the replay reads from bags), which costs a fraction of building rclpy message
     objects; a message in another layout is deserialised by rclpy.
     """
-    imu_decoder = cdr.MessageDecoder(cdr.IMU_TYPE)
-    mag_decoder = cdr.MessageDecoder(cdr.MAG_TYPE)
 
-    def imu_raw(raw: bytes) -> None:
-        decoded = imu_decoder(raw)
+    def __init__(self, node: Node, on_imu: ImuCallback, mag: MagPairing, events: QosEvents) -> None:
+        self._node = node
+        self._mag = mag
+        self._events = events
+        self._imu_decoder = cdr.MessageDecoder(cdr.IMU_TYPE)
+        self._mag_decoder = cdr.MessageDecoder(cdr.MAG_TYPE)
+        self._on_imu = on_imu
+        self._mag_subscription: Subscription | None = None
+        self.start_mag()
+        node.create_subscription(
+            Imu,
+            "imu/data_raw",
+            self._imu_raw,
+            SENSOR_QOS,
+            event_callbacks=events.subscription(),
+            raw=True,
+        )
+
+    @property
+    def listening_to_mag(self) -> bool:
+        return self._mag_subscription is not None
+
+    def start_mag(self) -> None:
+        """Listen to imu/mag (again).
+
+        Subscribed again, it comes after imu/data_raw: a SingleThreadedExecutor then serves
+        an IMU message before a magnetometer message waiting with it, which MagPairing's
+        stamps still pair as the bag reader does while the executor alternates the two.
+        """
+        if self._mag_subscription is None:
+            self._mag_subscription = self._node.create_subscription(
+                MagneticField,
+                "imu/mag",
+                self._mag_raw,
+                SENSOR_QOS,
+                event_callbacks=self._events.subscription(),
+                raw=True,
+            )
+
+    def stop_mag(self) -> None:
+        """Stop listening to imu/mag (nothing pending is kept)."""
+        if self._mag_subscription is not None:
+            self._node.destroy_subscription(self._mag_subscription)
+            self._mag_subscription = None
+            self._mag.clear()
+
+    def _imu_raw(self, raw: bytes) -> None:
+        decoded = self._imu_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, Imu)
         stamp, v, frame_id = decoded
-        on_imu(stamp, v[13:16], v[25:28], frame_id)
+        self._on_imu(stamp, v[13:16], v[25:28], frame_id)
 
-    def mag_raw(raw: bytes) -> None:
-        decoded = mag_decoder(raw)
+    def _mag_raw(self, raw: bytes) -> None:
+        decoded = self._mag_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, MagneticField)
-        mag.add(decoded[0], decoded[1][0:3])
-
-    subscription = events.subscription
-    node.create_subscription(
-        MagneticField, "imu/mag", mag_raw, SENSOR_QOS, event_callbacks=subscription(), raw=True
-    )
-    node.create_subscription(
-        Imu, "imu/data_raw", imu_raw, SENSOR_QOS, event_callbacks=subscription(), raw=True
-    )
+        self._mag.add(decoded[0], decoded[1][0:3])
 
 
 def _deserialised(raw: bytes, msg_type: Any) -> tuple[float, tuple[float, ...], str]:

@@ -47,12 +47,12 @@ from inalign_nodes.node_support import (
     MagPairing,
     ParameterUpdates,
     QosEvents,
+    SensorSubscriptions,
     declare_specs,
     fmt,
     fmt3,
     run_nodes,
     steady_timer,
-    subscribe_sensors,
 )
 
 WAITING = "waiting_for_alignment"
@@ -131,7 +131,7 @@ class StrapdownNode(Node):
             Imu, "imu/data", OUTPUT_QOS, event_callbacks=self.events.publisher()
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        subscribe_sensors(self, self._on_imu, self.mag, self.events)
+        self.sensors = SensorSubscriptions(self, self._on_imu, self.mag, self.events)
         self.create_subscription(
             Imu,
             "alignment/result",
