@@ -340,3 +340,34 @@ def test_strapdown_skips_bad_samples_and_resets_when_time_jumps_back(
     _, values = h.status(strapdown)
     assert values["state"] == "waiting_for_alignment"
 
+
+def test_imu_data_is_built_only_while_somebody_subscribes(
+    nav_harness: Harness, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from inalign_nodes import strapdown_node
+
+    built: list[int] = []
+    build = strapdown_node.navigation_imu_values
+
+    def counted(*args: Any) -> list[list[float]]:
+        rows = build(*args)
+        built.append(len(rows))
+        return rows
+
+    monkeypatch.setattr(strapdown_node, "navigation_imu_values", counted)
+    h = nav_harness
+    rest = _rest(8.0)
+    h.feed(rest.take(rest.t < T0 + 4.0))
+    assert h.spin_until(lambda: bool(h.odometry)), "no navigation"
+    h.feed(rest.take((rest.t >= T0 + 4.0) & (rest.t < T0 + 5.0)))
+    assert built == [], "imu/data built with no subscriber"
+    received: list[Imu] = []
+    h.feeder.create_subscription(Imu, "imu/data", received.append, 1000)
+    strapdown = h.strapdown
+    assert strapdown is not None
+    assert h.spin_until(lambda: strapdown.pub_imu.get_subscription_count() == 1)
+    later = rest.take(rest.t >= T0 + 5.0)
+    h.feed(later)
+    assert h.spin_until(lambda: len(received) == later.t.shape[0])
+    assert sum(built) == later.t.shape[0]
+    assert received[0].header.frame_id == "imu_link"

@@ -356,9 +356,15 @@ def make_executor(context: Context | None = None) -> Executor:
 
 
 def spin(executor: Executor, stop: threading.Event) -> None:
-    """Spin until ``stop`` is set or the context shuts down (checked ten times a second)."""
+    """Spin until ``stop`` is set or the context shuts down (which sets ``stop``).
+
+    Idle, the loop looks at ``stop`` ten times a second. It asks nothing of the context
+    per message: ``Context.ok()`` takes a lock and the handle's, 3.6 us a call, twice per
+    sample at 100 Hz.
+    """
+    executor.context.on_shutdown(stop.set)
     try:
-        while not stop.is_set() and executor.context.ok():
+        while not stop.is_set():
             executor.spin_once(timeout_sec=STOP_POLL_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -265,20 +265,23 @@ class StrapdownNode(Node):
     ) -> None:
         session = self.session
         assert session is not None
+        self.last_pose_cov = out.pose_cov[-1]
         # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
         # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
-        # what the latency is measured on.
-        odom_layout = cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame)
-        odom = odometry_values(out, self.q_base_imu)
+        # what the latency is measured on. A topic nobody subscribes to gets nothing (its
+        # messages, volatile, would reach nobody): at 100 Hz imu/data alone costs 0.5 % of a core.
         stamps = out.stamp_s.tolist()
-        for stamp, values in zip(stamps, odom, strict=True):
-            self.pub_odom.publish(cdr.encode_one(odom_layout, stamp, values))
-        imu_layout = cdr.layout(cdr.IMU_TYPE, self.frame_id)
-        imu = navigation_imu_values(out, session, t, f, self._accel_var)
-        for stamp, values in zip(stamps, imu, strict=True):
-            self.pub_imu.publish(cdr.encode_one(imu_layout, stamp, values))
-        self.published += len(out)
-        self.last_pose_cov = out.pose_cov[-1]
+        if self.pub_odom.get_subscription_count():
+            odom_layout = cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame)
+            odom = odometry_values(out, self.q_base_imu)
+            for stamp, values in zip(stamps, odom, strict=True):
+                self.pub_odom.publish(cdr.encode_one(odom_layout, stamp, values))
+            self.published += len(out)
+        if self.pub_imu.get_subscription_count():
+            imu_layout = cdr.layout(cdr.IMU_TYPE, self.frame_id)
+            imu = navigation_imu_values(out, session, t, f, self._accel_var)
+            for stamp, values in zip(stamps, imu, strict=True):
+                self.pub_imu.publish(cdr.encode_one(imu_layout, stamp, values))
 
     def _reset(self) -> None:
         self.session = None

@@ -162,3 +162,38 @@ def test_the_filter_nodes_spin_the_events_executor_unless_told_otherwise(
         single.shutdown()
     finally:
         try_shutdown(context=context)
+
+
+@pytest.mark.parametrize("ending", ["stop", "context shutdown"])
+def test_spinning_ends_on_stop_and_on_the_contexts_shutdown(ending: str) -> None:
+    import threading
+
+    import rclpy
+    from rclpy.context import Context
+
+    from inalign_nodes.node_support import make_executor, spin
+
+    context = Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("spun", context=context)
+    executor = make_executor(context)
+    executor.add_node(node)
+    stop = threading.Event()
+    thread = threading.Thread(target=spin, args=(executor, stop))
+    thread.start()
+    try:
+        thread.join(0.3)
+        assert thread.is_alive()
+        if ending == "stop":
+            stop.set()
+        else:
+            rclpy.shutdown(context=context)
+        thread.join(2.0)
+        assert not thread.is_alive()
+        assert stop.is_set()
+    finally:
+        stop.set()
+        thread.join(2.0)
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
