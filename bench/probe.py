@@ -1,9 +1,11 @@
 """Latency probe of `make bench`: records when odometry/ins and imu/data_raw messages arrive.
 
 Run as its own process (so that the emulator, in the bench's process, never waits for this
-one's interpreter lock): ``probe.py OUT.json``. Until SIGINT it notes the stamp and the
-CLOCK_MONOTONIC arrival time of every message, and ``OUT.json.ready`` appears at the first
-odometry message; on SIGINT it writes ``{"odometry": [[stamp, t], ...], "raw": [...]}``.
+one's interpreter lock): ``probe.py OUT.json [imu_data]``. Until SIGINT it notes the stamp and
+the CLOCK_MONOTONIC arrival time of every message, and ``OUT.json.ready`` appears at the first
+odometry message; on SIGINT it writes ``{"odometry": [[stamp, t], ...], "raw": [...]}``, with
+``imu_data`` also ``"imu_data": [...]`` (the strapdown node builds imu/data only for a
+subscriber).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ def main() -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     node = rclpy.create_node("bench_probe")
     seen: dict[str, list[tuple[float, float]]] = {"odometry": [], "raw": []}
+    if sys.argv[2:] == ["imu_data"]:
+        seen["imu_data"] = []
 
     def keep(kind: str) -> Any:
         def on_message(message: Any) -> None:
@@ -44,6 +48,8 @@ def main() -> int:
 
     node.create_subscription(Odometry, "odometry/ins", keep("odometry"), qos_profile_sensor_data)
     node.create_subscription(Imu, "imu/data_raw", keep("raw"), qos_profile_sensor_data)
+    if "imu_data" in seen:
+        node.create_subscription(Imu, "imu/data", keep("imu_data"), qos_profile_sensor_data)
     executor = EventsExecutor()  # the cheaper executor adds less to the latency it measures
     executor.add_node(node)
     while not stop.is_set():

@@ -178,10 +178,15 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def bench_live(rate_hz: float, seconds: float, graph: bool = False) -> dict[str, Any]:
+def bench_live(
+    rate_hz: float, seconds: float, graph: bool = False, imu_consumer: bool = False
+) -> dict[str, Any]:
     """The three nodes against the emulator: latency to odometry/ins and CPU.
 
-    As three processes, or with ``graph`` in one (`inalign_graph`).
+    As three processes, or with ``graph`` in one (`inalign_graph`); with ``imu_consumer``
+    the probe subscribes to imu/data too (which the strapdown node otherwise does not build).
+    The probe's own CPU share is measured alongside: a bare Python subscriber's cost at that
+    moment, for comparing runs on a host whose speed varies.
 
     Latency: from the return of the emulator's write of a record (CLOCK_MONOTONIC, shared by
     all processes) to the arrival of the odometry message whose stamp is that record's, in a
@@ -196,7 +201,7 @@ def bench_live(rate_hz: float, seconds: float, graph: bool = False) -> dict[str,
     from gx2_driver.emulator import Gx2Emulator, static_source
 
     root = HERE.parent / "ros2_ws" / "install"
-    work = TMP / f"live_{'graph_' if graph else ''}{rate_hz:g}"
+    work = TMP / f"live_{'graph_' if graph else ''}{'imu_' if imu_consumer else ''}{rate_hz:g}"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     env = dict(os.environ)
@@ -230,7 +235,8 @@ def bench_live(rate_hz: float, seconds: float, graph: bool = False) -> dict[str,
     probe_out = work / "probe.json"
     ready = work / "probe.json.ready"
     probe = subprocess.Popen(
-        [sys.executable, str(HERE / "probe.py"), str(probe_out)],
+        [sys.executable, str(HERE / "probe.py"), str(probe_out)]
+        + (["imu_data"] if imu_consumer else []),
         env=env,
         stderr=(work / "probe.stderr").open("wb"),
     )
@@ -254,11 +260,13 @@ def bench_live(rate_hz: float, seconds: float, graph: bool = False) -> dict[str,
         # let it catch up before measuring the steady state.
         time.sleep(3.0)
         cpu0 = {name: _cpu_seconds(p.pid) for name, p in processes.items()}
+        probe0 = _cpu_seconds(probe.pid)
         start = time.monotonic()
         writes_before = len(writes)
         time.sleep(seconds)
         elapsed = time.monotonic() - start
         cpu = {name: (_cpu_seconds(p.pid) - cpu0[name]) / elapsed for name, p in processes.items()}
+        probe_cpu = (_cpu_seconds(probe.pid) - probe0) / elapsed
         written = len(writes) - writes_before
         end = start + elapsed
         time.sleep(0.2)  # the last odometry of the window on its way
@@ -294,6 +302,9 @@ def bench_live(rate_hz: float, seconds: float, graph: bool = False) -> dict[str,
         "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else float("nan"),
         "cpu_share": cpu,
         "cpu_share_total": float(sum(cpu.values())),
+        "probe_cpu_share": probe_cpu,
+        "imu_consumer": imu_consumer,
+        "imu_data_received": sum(start <= a < end for _, a in seen.get("imu_data", [])),
     }
 
 
@@ -531,8 +542,8 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             "## Live graph (gx2_node, alignment_node, strapdown_node against the emulator)",
             "",
             "| nodes | rate Hz | records | odometry | latency median ms | p99 ms | CPU of one "
-            "core |",
-            "|---|---|---|---|---|---|---|",
+            "core | probe |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for row in live:
             c = row["cpu_share"]
@@ -540,6 +551,8 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
                 layout, cpu = "one process (`inalign_graph`)", ""
             else:
                 layout = "three processes"
+                if row.get("imu_consumer"):
+                    layout += f", imu/data subscribed ({row['imu_data_received']} messages)"
                 cpu = (
                     f" (gx2 {c['gx2_node'] * 100:.0f} %, alignment "
                     f"{c['alignment_node'] * 100:.0f} %, strapdown "
@@ -548,13 +561,18 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             lines.append(
                 f"| {layout} | {row['rate_hz']:.2f} | {row['records_written']} | "
                 f"{row['odometry_received']} | {row['latency_median_ms']:.2f} | "
-                f"{row['latency_p99_ms']:.2f} | {row['cpu_share_total'] * 100:.0f} %{cpu} |"
+                f"{row['latency_p99_ms']:.2f} | {row['cpu_share_total'] * 100:.0f} %{cpu} | "
+                f"{row.get('probe_cpu_share', math.nan) * 100:.1f} % |"
             )
         lines.append(
             "\nLatency: from the emulator's write of a record (monotonic clock, shared by the "
             "processes) to the arrival of its odometry/ins message in a probe process "
             "(bench/probe.py), the record known by the imu/data_raw message that followed its "
-            "write; CPU: utime + stime from /proc over the measured seconds, after alignment."
+            "write; CPU: utime + stime from /proc over the measured seconds, after alignment; "
+            "probe: the probe's own CPU over the same seconds (a bare rclpy subscriber of "
+            "imu/data_raw and odometry/ins: how costly a Python subscriber is at that moment "
+            "on this host, whose speed varies). imu/data is built only for a subscriber: the "
+            "row with it subscribed shows what it costs."
         )
     return "\n".join(lines) + "\n"
 
@@ -570,9 +588,9 @@ def main() -> int:
     results: dict[str, Any] = {"machine": machine}
     results["core"] = bench_core()
     results["driver"] = bench_driver(args.driver_seconds)
-    results["live"] = [
-        bench_live(rate, args.live_seconds, graph) for graph in (False, True) for rate in RATES
-    ]
+    results["live"] = [bench_live(rate, args.live_seconds) for rate in RATES]
+    results["live"].append(bench_live(RATES[0], args.live_seconds, imu_consumer=True))
+    results["live"] += [bench_live(rate, args.live_seconds, graph=True) for rate in RATES]
     results["replay"] = bench_replay(args.quick)
     (HERE / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
     text = _markdown(machine, results)
