@@ -50,6 +50,7 @@ import numpy.typing as npt
 from inalign_core import aiding, earth, ekf, filter_kernels
 from inalign_core import error_model as em
 from inalign_core import strapdown as strapdown_loop
+from inalign_core.ekf import CorrectedState, ErrorStateEkf
 from inalign_core.imu import NoiseModel
 from inalign_core.rotation import quat_conjugate, quat_rotate, quat_to_dcm, skew
 from inalign_core.strapdown import Strapdown
@@ -350,6 +351,16 @@ def _as_series(a: npt.ArrayLike, n: int, name: str) -> FloatArray:
     return arr
 
 
+class _Resident(NamedTuple):
+    """The compiled Navigator's state between its calls (:meth:`Navigator._sync`)."""
+
+    ns: FloatArray
+    counts: npt.NDArray[np.int64]
+    P: FloatArray
+    record: tuple[FloatArray, FloatArray, FloatArray]
+    series: FloatArray
+
+
 class Navigator:
     """Strapdown navigation with the closed-loop EKF and stationary / magnetic aiding.
 
@@ -379,7 +390,7 @@ class Navigator:
         )
         n = self.model.n_states
         try:
-            self.ekf = ekf.ErrorStateEkf(
+            self._ekf = ekf.ErrorStateEkf(
                 initial.initial_covariance(n), gate_probability=cfg.gate_probability
             )
         except ekf.EkfError as exc:
@@ -423,7 +434,9 @@ class Navigator:
         # Static flag of the last integrated sample (a flag change closes the interval).
         self._last_static = False
         self._hold_lla: tuple[float, float, float] | None = None
-        self.stats = NavStats()
+        self._stats = NavStats()
+        # The state in the compiled Navigator's arrays after a compiled call (see _sync).
+        self._resident: _Resident | None = None
         # (P, q, v, sample dt) at the last filter epoch: the outputs' covariances.
         # The first interval's system matrix: at rest at the initial state.
         C0 = _dcm(q0)
@@ -453,8 +466,8 @@ class Navigator:
         params[fk.P_GYRO_WHITE_VAR : fk.P_GYRO_WHITE_VAR + 3] = self._gyro_white_var
         params[fk.P_ACCEL_WHITE_VAR : fk.P_ACCEL_WHITE_VAR + 3] = accel_psd
         params[fk.P_DECAY : fk.P_DECAY + 6] = decay
-        params[fk.P_GATES + 1] = self.ekf.gate_threshold(1)
-        params[fk.P_GATES + 3] = self.ekf.gate_threshold(3)
+        params[fk.P_GATES + 1] = self._ekf.gate_threshold(1)
+        params[fk.P_GATES + 3] = self._ekf.gate_threshold(3)
         self._kernel_params = params
         self._kernel_qc = qc_const.copy()  # writable, as the kernels were compiled for
         self._kernel_flags = [0] * fk.FLAGS_SIZE
@@ -481,52 +494,86 @@ class Navigator:
     @property
     def q_enu_flu(self) -> FloatArray:
         """Current attitude, (4,)."""
+        self._sync()
         return self._strapdown.q_enu_flu
 
     @property
     def vel_enu_m_s(self) -> FloatArray:
         """Current velocity in ENU, (3,) m/s."""
+        self._sync()
         return self._strapdown.v_enu
 
     @property
     def lla(self) -> FloatArray:
         """Current ``[lat_rad, lon_rad, h_m]``."""
+        self._sync()
         return self._strapdown.lla
 
     @property
     def pos_enu_m(self) -> FloatArray:
         """Current position in the ENU frame at the start point, (3,) m."""
+        self._sync()
         return self._enu.from_lla(self._strapdown.lla)
 
     @property
     def gyro_bias_rad_s(self) -> FloatArray:
         """Current gyro bias estimate (FLU), (3,) rad/s."""
+        self._sync()
         return np.array(self._bg)
 
     @property
     def accel_bias_m_s2(self) -> FloatArray:
         """Current accelerometer bias estimate (FLU), (3,) m/s^2."""
+        self._sync()
         return np.array(self._ba)
 
     @property
     def gyro_scale(self) -> FloatArray:
         """Current gyro scale-factor estimate, (3,)."""
+        self._sync()
         return np.array(self._sg)
 
     @property
     def accel_scale(self) -> FloatArray:
         """Current accelerometer scale-factor estimate, (3,)."""
+        self._sync()
         return np.array(self._sa)
 
     @property
     def covariance(self) -> FloatArray:
         """Current error-state covariance, (n, n) (a copy)."""
-        return self.ekf.P.copy()
+        self._sync()
+        return self._ekf.P.copy()
 
     @property
     def stamp_s(self) -> float:
         """Time of the current state, s."""
+        self._sync()
         return float(self._strapdown.stamp_s)
+
+    @property
+    def stats(self) -> NavStats:
+        """What was taken and dropped so far."""
+        self._sync()
+        return self._stats
+
+    @property
+    def ekf(self) -> ErrorStateEkf:
+        """The error-state filter (covariance, update counts)."""
+        self._sync()
+        return self._ekf
+
+    def _sync(self) -> None:
+        """The Python state from the compiled Navigator's, when it holds it.
+
+        Between compiled calls the state stays in the kernel's arrays (:class:`_Resident`):
+        handing it to Python attributes and back took a live node a sixth of its time per
+        sample. Whatever reads or changes the state in Python comes through here first.
+        """
+        resident = self._resident
+        if resident is not None:
+            self._resident = None
+            self._take_kernel_state(*resident)
 
     # --- processing ----------------------------------------------------------------------
 
@@ -584,7 +631,7 @@ class Navigator:
             st = np.asarray(static_flags, dtype=bool)
             if st.shape != (n,):
                 raise NavigationError(f"static_flags must have shape ({n},), got {st.shape}")
-        if self._navigate_compiled and not self.ekf.x.any():
+        if self._compiled_next():
             assert self._kernels is not None
             fk = filter_kernels
             inp = np.empty((n, fk.IN_SIZE))
@@ -595,6 +642,10 @@ class Navigator:
             inp[:, fk.IN_STATIC] = st
             return self._navigate(self._kernels, inp, m is not None)
         return self._process(t, w, f, m, st)
+
+    def _compiled_next(self) -> bool:
+        """The next samples go to the compiled Navigator (whose state may be there still)."""
+        return self._navigate_compiled and (self._resident is not None or not self._ekf.x.any())
 
     def process_sample(
         self,
@@ -611,7 +662,7 @@ class Navigator:
         half a dozen numpy calls (at 100 Hz, numpy's cost per call on a node's cold caches,
         5 to 10 us, is most of what a node spends).
         """
-        if not (self._navigate_compiled and not self.ekf.x.any()):
+        if not self._compiled_next():
             return self.process(
                 [stamp_s], [gyro_rad_s], [accel_m_s2], None if mag_t is None else [mag_t], [static]
             )
@@ -629,6 +680,7 @@ class Navigator:
         st: npt.NDArray[np.bool_],
     ) -> NavOutput:
         """:meth:`process` on checked arrays, sample by sample in Python."""
+        self._sync()
         n = t.shape[0]
         finite = finite_rows(t, w, f)
         mag_ok = np.zeros(n, dtype=bool) if m is None else finite_rows(m)
@@ -641,7 +693,7 @@ class Navigator:
         use_mag = m is not None and self.config.mag_heading
         m_list: list[list[float]] = [] if m is None else m.tolist()
 
-        stats = self.stats
+        stats = self._stats
         sd = self._strapdown
         start = self._start_stamp
         max_gap = self.config.max_gap_s
@@ -769,20 +821,29 @@ class Navigator:
         fk = filter_kernels
         t = inp[:, fk.IN_T]
         use_mag = has_mag and self.config.mag_heading
-        ns = self._kernel_state(use_mag)
-        record = self._epoch_record
-        cached = self._kernel_series
-        if cached is not None and cached[0] is record:
-            series = cached[1]
-            ns[fk.NS_SERIES_OK] = 1.0
+        resident = self._resident
+        if resident is not None:
+            # The kernel's arrays as the last call left them: its state, the covariance, the
+            # last epoch and its series (valid where it says so), the counts accumulating.
+            ns, counts, P, record_arrays, series = resident
+            ns[fk.NS_STOP] = 0.0
+            ns[fk.NS_USE_MAG] = float(use_mag)
         else:
-            series = np.empty((4, 144))
-        counts = np.zeros(fk.COUNTS_SIZE, dtype=np.int64)
-        status, P, (rec_P, rec_F, rec_Qc), series, out, index = kernels.navigate(
+            ns = self._kernel_state(use_mag)
+            record = self._epoch_record
+            cached = self._kernel_series
+            if cached is not None and cached[0] is record:
+                series = cached[1]
+                ns[fk.NS_SERIES_OK] = 1.0
+            else:
+                series = np.empty((4, 144))
+            counts = np.zeros(fk.COUNTS_SIZE, dtype=np.int64)
+            P, record_arrays = self._ekf.P, (record.P, record.F, record.Qc)
+        status, P, record_arrays, series, out, index = kernels.navigate(
             inp,
             ns,
-            self.ekf.P,
-            (record.P, record.F, record.Qc),
+            P,
+            record_arrays,
             series,
             self._kernel_qc,
             self._kernel_params,
@@ -790,7 +851,9 @@ class Navigator:
             self._kernel_frame,
             counts,
         )
-        self._take_kernel_state(ns, counts, P, (rec_P, rec_F, rec_Qc), series)
+        self._resident = _Resident(ns, counts, P, record_arrays, series)
+        if status != fk.DONE:
+            self._sync()  # a failure's state, or the Python loop's turn
         if status == fk.FAILED:
             name = fk.MEASUREMENT_NAMES[counts[fk.C_ERROR_MEASUREMENT]]
             problem = (
@@ -915,7 +978,7 @@ class Navigator:
         self._last_mag_stamp = v[fk.NS_LAST_MAG]
         g = fk.NS_G_CACHE
         self._g_cache = (v[g], v[g + 1], v[g + 2])
-        stats = self.stats
+        stats = self._stats
         c = counts.tolist()  # ints; a numpy scalar each would cost more
         stats.samples += c[fk.C_SAMPLES]
         stats.before_start += c[fk.C_BEFORE_START]
@@ -927,7 +990,7 @@ class Navigator:
         stats.filter_steps += epochs
         if epochs:
             r = fk.NS_REC
-            self.ekf.adopt_counts(
+            self._ekf.adopt_counts(
                 P,
                 {name: c[fk.C_ACCEPTED + i] for i, name in enumerate(fk.MEASUREMENT_NAMES)},
                 {name: c[fk.C_REJECTED + i] for i, name in enumerate(fk.MEASUREMENT_NAMES)},
@@ -968,7 +1031,7 @@ class Navigator:
         if (
             self._kernels is not None
             and T <= filter_kernels.MAX_COMPILED_STEP_S
-            and not self.ekf.x.any()
+            and not self._ekf.x.any()
         ):
             self._compiled_epoch(self._kernels, T, static, mag, stamp)
             return
@@ -1018,7 +1081,7 @@ class Navigator:
             Phi, Qd = em.discretize(F, Qc, T, order=3)
         else:
             Phi, Qd = em.van_loan(F, Qc, T)
-        self.ekf.predict(Phi, Qd)
+        self._ekf.predict(Phi, Qd)
         self._C_prev_epoch = C_now
         use_mag = self._close_interval(static, mag, stamp, (lat, lon, h))
         if not (static or use_mag):
@@ -1041,9 +1104,9 @@ class Navigator:
 
         def apply(meas: aiding.Measurement) -> None:
             nonlocal changed
-            if self.ekf.update(meas).accepted:
-                ekf.feed_back(self.ekf.x, state)
-                self.ekf.reset_state()
+            if self._ekf.update(meas).accepted:
+                ekf.feed_back(self._ekf.x, state)
+                self._ekf.reset_state()
                 changed = True
 
         if static:
@@ -1083,7 +1146,7 @@ class Navigator:
                     np.array(mag), _dcm(state.q_enu_flu), cfg.declination_rad, cfg.mag_sigma_rad, n
                 )
             except aiding.AidingError:
-                self.stats.mag_unusable += 1
+                self._stats.mag_unusable += 1
             else:
                 apply(meas)
         if changed:
@@ -1109,7 +1172,7 @@ class Navigator:
         """An epoch's bookkeeping: the interval's sums reset, the held position taken at the
         start of a rest; returns whether the epoch uses the magnetometer reading (which is
         then consumed)."""
-        self.stats.filter_steps += 1
+        self._stats.filter_steps += 1
         self._acc_dt = 0.0
         self._acc[:] = [0.0] * 9
         if static and not self._was_static:
@@ -1179,7 +1242,7 @@ class Navigator:
         s = np.array([*row, *self._bg, *self._ba, *self._sg, *self._sa])
         report = np.empty(8)
         P, F, Qc = kernels.filter_epoch(
-            self.ekf.P,
+            self._ekf.P,
             self._kernel_qc,
             s,
             self._C_prev_epoch,
@@ -1190,18 +1253,18 @@ class Navigator:
         outcomes = []
         for name, outcome in zip(fk.MEASUREMENT_NAMES, report[0:4].tolist(), strict=True):
             if outcome == fk.UNUSABLE:
-                self.stats.mag_unusable += 1
+                self._stats.mag_unusable += 1
             elif outcome in (fk.ACCEPTED, fk.REJECTED):
                 outcomes.append((name, outcome == fk.ACCEPTED))
             elif outcome != fk.SKIPPED:
-                self.ekf.adopt(P, outcomes)
+                self._ekf.adopt(P, outcomes)
                 problem = (
                     "innovation is not finite"
                     if outcome == fk.NOT_FINITE
                     else "innovation covariance is not positive definite"
                 )
                 raise ekf.EkfError(f"measurement {name!r}: {problem}")
-        self.ekf.adopt(P, outcomes)
+        self._ekf.adopt(P, outcomes)
         if any(accepted for _, accepted in outcomes):
             # (The kernel has put the corrected attitude into _C_prev_epoch.)
             self._take_corrections(
@@ -1224,7 +1287,7 @@ class Navigator:
         return g
 
     @staticmethod
-    def _local_offset(state: ekf.CorrectedState, ref: tuple[float, float, float]) -> FloatArray:
+    def _local_offset(state: CorrectedState, ref: tuple[float, float, float]) -> FloatArray:
         """ENU metres of the state from a nearby reference point (first order)."""
         sl = math.sin(state.lat_rad)
         w2 = 1.0 - earth.E2 * sl * sl
@@ -1255,7 +1318,7 @@ class Navigator:
     def _record(self, stamp: float, F: FloatArray, Qc: FloatArray) -> _Epoch:
         """What the outputs need from a filter epoch (P is never modified in place)."""
         dt = self._last_dt if self._last_dt > 0.0 else self._period
-        return _Epoch(self.ekf.P, dt, self._bg, self._sg, stamp, F, Qc, self._ba)
+        return _Epoch(self._ekf.P, dt, self._bg, self._sg, stamp, F, Qc, self._ba)
 
     def _output_covariances(
         self,
