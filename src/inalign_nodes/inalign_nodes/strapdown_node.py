@@ -180,9 +180,9 @@ class StrapdownNode(Node):
         session = self.session
         if session is not None:
             # One sample as floats, the way with the fewest numpy calls (most of the node's
-            # time at 100 Hz); the same outputs as a block of one.
-            with np.errstate(invalid="ignore", over="ignore"):
-                out = session.process_sample(stamp, gyro, accel, mag)
+            # time at 100 Hz); the same outputs as a block of one. (The session calibrates a
+            # NaN/Inf sample, which the Navigator then drops, with numpy's warnings off.)
+            out = session.process_sample(stamp, gyro, accel, mag)
             if len(out):
                 self._publish(out, (stamp,), (accel,))
         elif self._pending is not None and self.rate.rate_hz is not None:
