@@ -269,7 +269,8 @@ class StrapdownNode(Node):
         # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
         # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
         # what the latency is measured on. A topic nobody subscribes to gets nothing (its
-        # messages, volatile, would reach nobody): at 100 Hz imu/data alone costs 0.5 % of a core.
+        # messages, volatile, would reach nobody): at 100 Hz this node took 7.4 % of a core
+        # without a subscriber on imu/data and 8.5 % with one (make bench).
         stamps = out.stamp_s.tolist()
         if self.pub_odom.get_subscription_count():
             odom_layout = cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame)
