@@ -133,7 +133,7 @@ def odometry_rows(out: NavOutput, q_base_imu: FloatArray) -> FloatArray:
     rows = np.empty((n, ODOMETRY_DOUBLES))
     rows[:, 0:3] = out.pos_enu_m
     rows[:, 7:43] = out.pose_cov.reshape(n, 36)
-    if q_base_imu.tolist() == [1.0, 0.0, 0.0, 0.0]:
+    if is_identity_mounting(q_base_imu):
         # imu_link is base_link (the default): the rotations below would change nothing.
         rows[:, 3:7] = quat_to_xyzw(out.q_enu_flu)
         rows[:, 43:46] = out.vel_body_m_s
@@ -199,6 +199,7 @@ _ROTATION_BLOCK = (21, 22, 23, 27, 28, 29, 33, 34, 35)
 
 
 def is_identity_mounting(q_base_imu: FloatArray) -> bool:
+    """imu_link is base_link (``mounting_rpy_deg`` all zero, the default)."""
     return bool(q_base_imu.tolist() == [1.0, 0.0, 0.0, 0.0])
 
 
