@@ -18,3 +18,14 @@ def built() -> Iterator[filter_kernels.Kernels]:
     assert kernels is not None and isinstance(kernels.navigate, aot.Checked)
     yield kernels
     strapdown.use_compiled("auto")
+
+
+@pytest.fixture(params=["python", "compiled"])
+def code(request: pytest.FixtureRequest) -> Iterator[str]:
+    """The test runs the numpy code or the compiled kernels (skips the latter without numba)."""
+    try:
+        if not strapdown.use_compiled(request.param) and request.param == "compiled":
+            pytest.skip("numba is not installed")
+        yield request.param
+    finally:
+        strapdown.use_compiled("auto")

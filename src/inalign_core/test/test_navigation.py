@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -333,19 +332,6 @@ def test_navigation_follows_an_exact_pendulum_swing() -> None:
         gyro - rot.quat_rotate(rot.quat_conjugate(out.q_enu_flu), earth.earth_rate_enu(LAT)),
         atol=1e-6,
     )
-
-
-@pytest.fixture(params=["python", "compiled"])
-def code(request: pytest.FixtureRequest) -> Iterator[str]:
-    """The Navigators of the test run the numpy code or the compiled kernels."""
-    from inalign_core import strapdown
-
-    try:
-        if not strapdown.use_compiled(request.param) and request.param == "compiled":
-            pytest.skip("numba is not installed")
-        yield request.param
-    finally:
-        strapdown.use_compiled("auto")
 
 
 @pytest.mark.parametrize(

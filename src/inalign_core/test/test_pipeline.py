@@ -3,32 +3,46 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
-from inalign_core import strapdown
-from inalign_core.alignment import Aligner, AlignerConfig
+from inalign_core.alignment import Aligner, AlignerConfig, AlignmentResult
 from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.pipeline import SAME_STAMP_S, NavigationSession, NavSessionConfig
-from inalign_core.simulate import make_scenario, simulate
+from inalign_core.simulate import Simulation, make_scenario, simulate
 
 
-def test_the_alignments_last_sample_is_ignored_even_a_float_step_later() -> None:
-    scenario = make_scenario("static-pendulum", duration_s=14.0, rest_s=12.0)
-    sim = simulate(scenario, imu="gx2", seed=2)
-    lat = math.radians(scenario.lat_deg)
+def _aligned(duration_s: float, seed: int) -> tuple[Simulation, AlignmentResult, NoiseModel]:
+    """A simulated static-pendulum run (12 s of rest first) and its alignment."""
+    scenario = make_scenario("static-pendulum", duration_s=duration_s, rest_s=12.0)
+    sim = simulate(scenario, imu="gx2", seed=seed)
     noise = NoiseModel.gx2()
     aligner = Aligner(
-        AlignerConfig(lat_rad=lat, h_m=scenario.height_m, min_static_s=5.0, max_static_s=8.0),
+        AlignerConfig(
+            lat_rad=math.radians(scenario.lat_deg),
+            h_m=scenario.height_m,
+            min_static_s=5.0,
+            max_static_s=8.0,
+        ),
         noise,
     )
     result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
     assert result is not None and result.aligned and result.window_end_s is not None
-    session = NavigationSession(
-        result, noise, config=NavSessionConfig(lat_rad=lat, h_m=scenario.height_m)
+    return sim, result, noise
+
+
+def _session_config(sim: Simulation, mode: str = "full") -> NavSessionConfig:
+    scenario = sim.scenario
+    return NavSessionConfig(
+        mode=mode, lat_rad=math.radians(scenario.lat_deg), h_m=scenario.height_m
     )
+
+
+def test_the_alignments_last_sample_is_ignored_even_a_float_step_later() -> None:
+    sim, result, noise = _aligned(14.0, seed=2)
+    assert result.window_end_s is not None
+    session = NavigationSession(result, noise, config=_session_config(sim))
     k = int(np.searchsorted(sim.stamps, result.window_end_s))
     assert sim.stamps[k] == result.window_end_s
     # The window's last sample as a live node gets it back from a message: its stamp in
@@ -53,32 +67,12 @@ def test_the_alignments_last_sample_is_ignored_even_a_float_step_later() -> None
     assert session.navigator.stats.before_start == 3
 
 
-@pytest.fixture(params=["python", "compiled"])
-def code(request: pytest.FixtureRequest) -> Iterator[str]:
-    """The sessions of the test run the numpy code or the compiled kernels."""
-    try:
-        if not strapdown.use_compiled(request.param) and request.param == "compiled":
-            pytest.skip("numba is not installed")
-        yield request.param
-    finally:
-        strapdown.use_compiled("auto")
-
-
 @pytest.mark.parametrize("mode", ["full", "coarse"])
 @pytest.mark.parametrize("calibrated", [False, True])
 def test_samples_given_as_floats_navigate_as_blocks_of_one(
     mode: str, calibrated: bool, code: str
 ) -> None:
-    scenario = make_scenario("static-pendulum", duration_s=20.0, rest_s=12.0)
-    sim = simulate(scenario, imu="gx2", seed=3)
-    lat = math.radians(scenario.lat_deg)
-    noise = NoiseModel.gx2()
-    aligner = Aligner(
-        AlignerConfig(lat_rad=lat, h_m=scenario.height_m, min_static_s=5.0, max_static_s=8.0),
-        noise,
-    )
-    result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
-    assert result is not None and result.aligned
+    sim, result, noise = _aligned(20.0, seed=3)
     calibration = (
         Calibration(
             gyro_bias_rad_s=np.array([1e-4, -2e-4, 3e-4]),
@@ -88,7 +82,7 @@ def test_samples_given_as_floats_navigate_as_blocks_of_one(
         if calibrated
         else None
     )
-    config = NavSessionConfig(mode=mode, lat_rad=lat, h_m=scenario.height_m)
+    config = _session_config(sim, mode)
     blocks, floats = (NavigationSession(result, noise, calibration, config) for _ in range(2))
     k0 = int(np.searchsorted(sim.stamps, result.window_end_s)) - 2  # the last two, and the end
     t = sim.stamps[k0 : k0 + 900].copy()

@@ -230,33 +230,23 @@ def test_streaming_gives_the_batch_decisions_for_any_chunking() -> None:
         assert_identical(got, batch)
 
 
-@pytest.mark.parametrize("code", ["python", "compiled"])
 def test_samples_as_floats_get_the_decisions_of_blocks(code: str) -> None:
-    from inalign_core import strapdown
-
     sim = simulate.simulate(simulate.make_scenario("stop-and-go", duration_s=30.0), "gx2", seed=3)
     cfg = GlrtConfig.from_noise_model(NoiseModel.gx2(), sim.scenario.rate_hz)
-    try:
-        if not strapdown.use_compiled(code) and code == "compiled":
-            pytest.skip("numba is not installed")
-        statistic, whole = WindowDecision(cfg).update(sim.gyro_rad_s, sim.accel_m_s2)
-        mixed = WindowDecision(cfg)
-        got: list[bool] = []
-        k = 0
-        # One by one through the first window and beyond, a block in between (its statistics
-        # show the windows the samples before left), one by one on, a block again.
-        for size in [1] * (cfg.window + 30) + [57] + [1] * 400 + [50]:
-            if size == 1:
-                got.append(mixed.update_one(sim.gyro_rad_s[k].tolist(), sim.accel_m_s2[k].tolist()))
-            else:
-                block, flags = mixed.update(
-                    sim.gyro_rad_s[k : k + size], sim.accel_m_s2[k : k + size]
-                )
-                np.testing.assert_array_equal(block, statistic[k : k + size])
-                got.extend(flags)
-            k += size
-    finally:
-        strapdown.use_compiled("auto")
+    statistic, whole = WindowDecision(cfg).update(sim.gyro_rad_s, sim.accel_m_s2)
+    mixed = WindowDecision(cfg)
+    got: list[bool] = []
+    k = 0
+    # One by one through the first window and beyond, a block in between (its statistics
+    # show the windows the samples before left), one by one on, a block again.
+    for size in [1] * (cfg.window + 30) + [57] + [1] * 400 + [50]:
+        if size == 1:
+            got.append(mixed.update_one(sim.gyro_rad_s[k].tolist(), sim.accel_m_s2[k].tolist()))
+        else:
+            block, flags = mixed.update(sim.gyro_rad_s[k : k + size], sim.accel_m_s2[k : k + size])
+            np.testing.assert_array_equal(block, statistic[k : k + size])
+            got.extend(flags)
+        k += size
     assert 0 < sum(got) < len(got)
     np.testing.assert_array_equal(got, whole[:k])
 
