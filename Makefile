@@ -44,9 +44,8 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 		--event-handlers console_cohesion- summary+ status- > $(WS)/log/make-build.log 2>&1 \
 		|| { cat $(WS)/log/make-build.log; exit 1; }
 	@grep '^Summary' $(WS)/log/make-build.log
-	@echo "compiled kernels: numba's cache and the module built ahead of time (about a minute)"
-	@$(ACTIVATE) && python -c "from inalign_core import aot, filter_kernels; \
-		aot.main(); filter_kernels.warm_up()"
+	@echo "compiled kernels: numba compiles them into its cache (about a minute the first time)"
+	@$(ACTIVATE) && python -c "from inalign_core import navigation; navigation.warm_up()"
 	@touch $@
 
 demo: setup

@@ -118,57 +118,37 @@ def read_floor(bag: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
-def _has_aot() -> bool:
-    from inalign_core import aot
-
-    return aot.load() is not None
-
-
-def _has_numba() -> bool:
-    from inalign_core import strapdown
-
-    return strapdown.compiled_kernel() is not None
-
-
 def bench_replay(quick: bool) -> dict[str, Any]:
     long_s = 600.0 if quick else 3600.0
     short = _simulated_bag("static_pendulum_10min", 600.0)
     long = _simulated_bag(f"static_pendulum_{int(long_s)}s", long_s)
-    # One replay to compile numba's kernel into its cache, so the runs below load it.
-    if _has_numba():
-        _run(["replay", str(short), "-o", str(TMP / "replay_warm"), "--overwrite"])
+    # One replay first: the kernels are in numba's cache for the runs below.
+    _run(["replay", str(short), "-o", str(TMP / "replay_warm"), "--overwrite"])
     runs = {}
-    for name, bag, env, repeat in (
-        ("short", short, {}, 1),
+    for name, bag, repeat in (
+        ("short", short, 1),
         # The best of three: the VM's disk and neighbours vary from one run to the next.
-        ("long", long, {}, 3),
-        ("long_python", long, {"INALIGN_NO_NUMBA": "1"}, 1),
+        ("long", long, 3),
     ):
         target = TMP / f"replay_{name}"
         for _ in range(repeat):
             shutil.rmtree(target, ignore_errors=True)
-            result = _run(["replay", str(bag), "-o", str(target)], env)
+            result = _run(["replay", str(bag), "-o", str(target)])
             if name not in runs or result[0] < runs[name][0]:
                 runs[name] = result
     # The floor right after the replays, on the same machine state.
     floor_s, samples = read_floor(long)
-    wall, wall_python = runs["long"][0], runs["long_python"][0]
+    wall = runs["long"][0]
     return {
         "samples": samples,
         "bag_s": long_s,
         "floor_s": floor_s,
         "floor_samples_per_s": samples / floor_s,
-        "numba": _has_numba(),
-        "aot": _has_aot(),
         "replay_s": wall,
         "replay_samples_per_s": samples / wall,
         "ratio_to_floor": wall / floor_s,
-        "replay_python_s": wall_python,
-        "replay_python_samples_per_s": samples / wall_python,
-        "ratio_python_to_floor": wall_python / floor_s,
         "peak_rss_mib_10min": runs["short"][1],
         "peak_rss_mib_long": runs["long"][1],
-        "peak_rss_mib_long_python": runs["long_python"][1],
     }
 
 
@@ -346,77 +326,100 @@ def bench_core() -> dict[str, float]:
 
         return run
 
-    init = NavInitialState(
-        stamp_s=0.0,
-        q_enu_flu=q0,
-        lat_rad=lat,
-        lon_rad=lon,
-        h_m=h,
-        attitude_cov_rad2=1e-4,
-        gyro_bias_cov=1e-6,
-        accel_bias_cov=1e-3,
-    )
-    nav = Navigator(init, NoiseModel.gx2())
+    from inalign_core import ekf
+
+    P = np.eye(15)
+    x = np.zeros(15)
     zupt = aiding.zero_velocity(np.zeros(3), 0.01)
+    cross = np.zeros((15, 3))
+    gate = ekf.gate_threshold(0.9999, 3)
 
     def update() -> object:
-        result = nav.ekf.update(zupt)
-        nav.ekf.reset_state()
-        return result
-
-    from inalign_core import strapdown as strapdown_module
+        P[:, :] = np.eye(15)
+        return ekf.update(P, x, zupt.H, zupt.R, zupt.innovation, cross, False, gate)
 
     session = NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0)
-    out: dict[str, float] = {"zupt_update_us": _per_call_us(update, 2000)}
-    for loop in ("python", "compiled"):
-        if strapdown_module.use_compiled(loop) != (loop == "compiled"):
-            continue  # no numba
-        out[f"strapdown_{loop}_us_per_sample"] = _per_call_us(strapdown, 1) / n
-        out[f"navigator_100hz_{loop}_us_per_sample"] = (
+    out: dict[str, float] = {
+        "zupt_update_us": _per_call_us(update, 2000),
+        "strapdown_us_per_sample": _per_call_us(strapdown, 1) / n,
+        "navigator_100hz_us_per_sample": (
             _per_call_us(navigator(NavConfig(filter_rate_hz=100.0)), 1) / n
-        )
-        out[f"navigator_session_{loop}_us_per_sample"] = _per_call_us(navigator(session), 1) / n
-    strapdown_module.use_compiled("auto")
-    out.update(_numba_start_up())
+        ),
+        "navigator_session_us_per_sample": _per_call_us(navigator(session), 1) / n,
+    }
+    out.update(_start_up())
     return out
 
 
-_NUMBA_START = """
+_KERNELS_START = """
 import sys, time
-import numpy as np
-from inalign_core import aot
 t0 = time.perf_counter()
-if aot.load() is None:
-    import numba
+import numba
 t1 = time.perf_counter()
-from inalign_core import filter_kernels
-filter_kernels.warm_up()
+from inalign_core import navigation
+navigation.warm_up()
 t2 = time.perf_counter()
-print(t1 - t0, t2 - t1, int("numba" in sys.modules))
+print(t1 - t0, t2 - t1)
 """
 
 
-def _numba_start_up() -> dict[str, float]:
-    """Seconds to load every kernel: from the module built ahead of time (without numba),
-    and from numba's cache (importing numba, then the first call of each kernel)."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return {}
+def _start_up() -> dict[str, float]:
+    """Seconds to import numba and to load every kernel from its cache (the warm-up)."""
+    done = subprocess.run(
+        [sys.executable, "-c", _KERNELS_START], capture_output=True, text=True, check=True
+    )
+    imported, loaded = (float(v) for v in done.stdout.split())
+    return {"numba_import_s": imported, "kernels_from_cache_s": loaded}
+
+
+def bench_node_start(repeat: int = 3) -> dict[str, float]:
+    """Start-up of an alignment_node or strapdown_node process with the kernels in numba's
+    cache: the seconds from the process's start to its "ready" log line (subscribed), and to
+    its subscription on imu/data_raw seen from another process (discovery included); the
+    best of ``repeat`` starts each."""
+    import random
+    import re
+
+    import rclpy
+    from rclpy.context import Context
+
+    root = HERE.parent / "ros2_ws" / "install" / "inalign_nodes" / "lib" / "inalign_nodes"
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(random.randint(120, 200))
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    context = Context()
+    rclpy.init(context=context)
+    watcher = rclpy.create_node("bench_start_watcher", context=context)
     out: dict[str, float] = {}
-    for key, env in (("aot", {}), ("numba", {"INALIGN_NO_AOT": "1"})):
-        done = subprocess.run(
-            [sys.executable, "-c", _NUMBA_START],
-            capture_output=True,
-            text=True,
-            check=True,
-            env={**os.environ, **env},
-        )
-        imported, first_call, numba_imported = (float(v) for v in done.stdout.split())
-        if key == "aot" and numba_imported:
-            continue  # not built
-        out[f"{key}_import_s"] = imported
-        out[f"{key}_first_call_s"] = first_call
+    try:
+        for name in ("alignment_node", "strapdown_node"):
+            seen, ready = math.inf, math.inf
+            for k in range(repeat):
+                log = TMP / f"start_{name}_{k}.stderr"
+                start = time.monotonic()
+                with log.open("wb") as stderr:
+                    process = subprocess.Popen(
+                        [str(root / name)], env=env, stdout=subprocess.DEVNULL, stderr=stderr
+                    )
+                try:
+                    while time.monotonic() - start < 60.0:
+                        infos = watcher.get_subscriptions_info_by_topic("/imu/data_raw")
+                        if any(info.node_name == name for info in infos):
+                            seen = min(seen, time.monotonic() - start)
+                            break
+                        time.sleep(0.01)
+                finally:
+                    process.send_signal(2)
+                    process.wait(timeout=10)
+                found = re.search(r"ready, ([0-9.]+) s after the process started", log.read_text())
+                if found:
+                    ready = min(ready, float(found.group(1)))
+            out[f"{name}_ready_s"] = ready
+            out[f"{name}_seen_s"] = seen
+    finally:
+        watcher.destroy_node()
+        rclpy.try_shutdown(context=context)
     return out
 
 
@@ -445,11 +448,6 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
     ]
     replay = results.get("replay")
     if replay:
-        loop = (
-            ("compiled kernels built ahead of time" if replay.get("aot") else "numba's JIT")
-            if replay["numba"]
-            else "plain Python (numba not installed)"
-        )
         lines += [
             "## Replay (full mode, simulated static-pendulum at 100 Hz)",
             "",
@@ -459,16 +457,12 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
             f"| read-only floor | {replay['floor_s']:.1f} s ({replay['floor_samples_per_s']:,.0f}"
             " samples/s) | rosbags AnyReader reads and deserialises /imu/data_raw + /imu/mag |",
             f"| replay | {replay['replay_s']:.1f} s ({replay['replay_samples_per_s']:,.0f}"
-            f" samples/s) | `inalign replay BAG -o OUT` wall time, start-up included, best of"
-            f" three runs; {loop} |",
-            f"| ratio to floor | {replay['ratio_to_floor']:.2f} | replay / floor (target <= 2) |",
-            f"| replay, plain Python | {replay['replay_python_s']:.1f} s "
-            f"({replay['replay_python_samples_per_s']:,.0f} samples/s), ratio "
-            f"{replay['ratio_python_to_floor']:.2f} | the same with `INALIGN_NO_NUMBA=1` |",
+            " samples/s) | `inalign replay BAG -o OUT` wall time, start-up included, best of"
+            " three runs |",
+            f"| ratio to floor | {replay['ratio_to_floor']:.2f} | replay / floor |",
             f"| peak memory, 10 min bag | {replay['peak_rss_mib_10min']:.0f} MiB "
             "| VmHWM of the replay process |",
-            f"| peak memory, long bag | {replay['peak_rss_mib_long']:.0f} MiB "
-            f"({replay['peak_rss_mib_long_python']:.0f} MiB without numba) | VmHWM |",
+            f"| peak memory, long bag | {replay['peak_rss_mib_long']:.0f} MiB | VmHWM |",
             "",
         ]
     core = results.get("core")
@@ -476,46 +470,38 @@ def _markdown(machine: dict[str, str], results: dict[str, Any]) -> str:
         lines += [
             "## Core cost per sample (60 s simulated pendulum, 100 Hz)",
             "",
-            "| figure | plain Python µs | numba µs |",
-            "|---|---|---|",
-        ]
-        for key, text in (
-            ("strapdown", "strapdown (`integrate_rates`) per sample"),
-            ("navigator_100hz", "Navigator, covariance at 100 Hz throughout, per sample"),
-            (
-                "navigator_session",
-                "Navigator as navigation runs it (covariance at 10 Hz moving), per sample",
-            ),
-        ):
-            python = core.get(f"{key}_python_us_per_sample", math.nan)
-            compiled = core.get(f"{key}_compiled_us_per_sample", math.nan)
-            lines.append(f"| {text} | {python:.1f} | {compiled:.1f} |")
-        lines += [
-            f"| one zero-velocity update (gated Joseph form) | {core['zupt_update_us']:.1f} | |",
+            "| figure | µs |",
+            "|---|---|",
+            f"| strapdown (`integrate_rates`) per sample | {core['strapdown_us_per_sample']:.2f} |",
+            "| Navigator, covariance at 100 Hz throughout, per sample | "
+            f"{core['navigator_100hz_us_per_sample']:.2f} |",
+            "| Navigator as navigation runs it (covariance at 10 Hz moving), per sample | "
+            f"{core['navigator_session_us_per_sample']:.2f} |",
+            f"| one zero-velocity update (gated Joseph form, from Python) | "
+            f"{core['zupt_update_us']:.2f} |",
+            "",
+            f"Start-up: numba's import {core['numba_import_s']:.2f} s, every kernel from its "
+            f"cache {core['kernels_from_cache_s']:.2f} s (`navigation.warm_up`; compiling "
+            "them into an empty cache, as `make setup` does, takes about a minute).",
             "",
         ]
-        if "aot_first_call_s" in core:
-            lines += [
-                "Start-up of the compiled kernels (strapdown, filter epoch, outputs, whole "
-                "batch, GLRT; `filter_kernels.warm_up`): "
-                f"{core['aot_first_call_s']:.2f} s from the module `make setup` builds ahead "
-                "of time (`inalign_core.aot`, numba not imported); with `INALIGN_NO_AOT=1`, "
-                f"numba's import {core['numba_import_s']:.2f} s and the kernels from its cache "
-                f"{core['numba_first_call_s']:.2f} s. The nodes load them at start, a replay "
-                "at its start.",
-                "",
-            ]
-        elif "numba_import_s" in core:
-            lines += [
-                f"numba start-up: import {core['numba_import_s']:.2f} s, the kernels "
-                "(strapdown, filter epoch, outputs, whole batch, GLRT) "
-                f"{core['numba_first_call_s']:.2f} s "
-                "from numba's cache (`filter_kernels.warm_up`; compiling them the first time "
-                "takes about half a minute, done by `make setup`). The nodes load them at "
-                "start; a replay of at least 50,000 samples too, shorter ones run the numpy "
-                "code.",
-                "",
-            ]
+    start = results.get("start")
+    if start:
+        lines += [
+            "## Node start-up (kernels in numba's cache)",
+            "",
+            "| node | ready, s | subscription seen, s |",
+            "|---|---|---|",
+            f"| alignment_node | {start['alignment_node_ready_s']:.2f} | "
+            f"{start['alignment_node_seen_s']:.2f} |",
+            f"| strapdown_node | {start['strapdown_node_ready_s']:.2f} | "
+            f"{start['strapdown_node_seen_s']:.2f} |",
+            "",
+            "Ready: from the process's start to the node's \"ready\" log line (kernels loaded, "
+            "subscriptions made); seen: to its subscription on imu/data_raw as another "
+            "process discovers it (DDS discovery included). Best of three starts each.",
+            "",
+        ]
     driver = results.get("driver")
     if driver:
         lines += [
@@ -587,6 +573,7 @@ def main() -> int:
     machine = _machine()
     results: dict[str, Any] = {"machine": machine}
     results["core"] = bench_core()
+    results["start"] = bench_node_start()
     results["driver"] = bench_driver(args.driver_seconds)
     results["live"] = [bench_live(rate, args.live_seconds) for rate in RATES]
     results["live"].append(bench_live(RATES[0], args.live_seconds, imu_consumer=True))

@@ -20,9 +20,12 @@ RUN pip install --no-cache-dir --break-system-packages \
         "$(grep -E '^rosbags==' /tmp/requirements.txt)"
 
 COPY src src
+# The compiled kernels into numba's cache in the image: a container's nodes start in seconds.
 RUN . /opt/ros/jazzy/setup.bash \
     && colcon build --base-paths src --build-base build --install-base install \
-    && rm -rf build log
+    && rm -rf build log \
+    && . install/setup.bash \
+    && python3 -c "from inalign_core import navigation; navigation.warm_up()"
 
 COPY docker/entrypoint.sh /entrypoint.sh
 ENTRYPOINT ["/entrypoint.sh"]

@@ -28,9 +28,8 @@ from sensor_msgs.msg import Imu, MagneticField
 
 from gx2_driver.emulator import Gx2Emulator, SourceSample
 from gx2_driver.node import Gx2Node
-from inalign_core import filter_kernels
+from inalign_core import navigation
 from inalign_core import simulate as sim
-from inalign_core import strapdown as strapdown_loop
 from inalign_nodes.alignment_node import AlignmentNode
 from inalign_nodes.node_support import LATCHED_QOS, SENSOR_QOS
 from inalign_nodes.strapdown_node import StrapdownNode
@@ -85,10 +84,8 @@ class LiveGraph:
         strapdown: dict[str, Any] | None = None,
         params_file: Path | None = None,
     ) -> None:
-        # The code the executables run (node_support.init_ros): the compiled kernels where
-        # they are there; "auto" again on close.
-        strapdown_loop.use_compiled("compiled")
-        filter_kernels.warm_up()
+        # As the executables do (node_support.init_ros): the kernels ready before any node.
+        navigation.warm_up()
         self.context = Context()
         rclpy.init(context=self.context)
         self.probe_data = Probe()
@@ -192,7 +189,6 @@ class LiveGraph:
             node.destroy_node()
         self.emulator.stop()
         rclpy.try_shutdown(context=self.context)
-        strapdown_loop.use_compiled("auto")
 
     def __enter__(self) -> LiveGraph:
         return self

@@ -25,11 +25,12 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Imu, MagneticField
 from std_srvs.srv import Trigger
 
+from gx2_driver.messages import stamp_parts
 from inalign_core import simulate as sim
 from inalign_core.alignment import Aligner, AlignmentResult
 from inalign_nodes import params
 from inalign_nodes.alignment_node import AlignmentNode
-from inalign_nodes.conversions import alignment_row, fill, stamp_parts
+from inalign_nodes.conversions import alignment_row, fill
 from inalign_nodes.node_support import LATCHED_QOS
 from inalign_nodes.strapdown_node import StrapdownNode
 
@@ -347,14 +348,14 @@ def test_imu_data_is_built_only_while_somebody_subscribes(
     from inalign_nodes import strapdown_node
 
     built: list[int] = []
-    build = strapdown_node.navigation_imu_values
+    build = strapdown_node.navigation_imu_rows
 
-    def counted(*args: Any) -> list[list[float]]:
+    def counted(*args: Any) -> Any:
         rows = build(*args)
         built.append(len(rows))
         return rows
 
-    monkeypatch.setattr(strapdown_node, "navigation_imu_values", counted)
+    monkeypatch.setattr(strapdown_node, "navigation_imu_rows", counted)
     h = nav_harness
     rest = _rest(8.0)
     h.feed(rest.take(rest.t < T0 + 4.0))

@@ -11,7 +11,7 @@ from pathlib import Path
 from support import REPO_ROOT
 
 CORE = REPO_ROOT / "src" / "inalign_core"
-ALLOWED_THIRD_PARTY = {"numpy", "scipy"}
+ALLOWED_THIRD_PARTY = {"numpy", "scipy", "numba"}
 
 # A meta-path finder that makes every ROS package unimportable, then imports every module of
 # the pip-installed core and checks it came from the pip target, not the colcon overlay.
@@ -67,7 +67,7 @@ def test_core_installs_with_pip_and_imports_without_ros(tmp_path: Path) -> None:
     assert result.stdout.startswith("imported")
 
 
-def test_core_sources_import_only_numpy_scipy_and_the_standard_library() -> None:
+def test_core_sources_import_only_numpy_scipy_numba_and_the_standard_library() -> None:
     stdlib = set(sys.stdlib_module_names)
     for path in sorted((CORE / "inalign_core").rglob("*.py")):
         tree = ast.parse(path.read_text(), filename=str(path))

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 import yaml
 from live_graph import FAST_ALIGNMENT, LiveGraph, scenario_source, stamp_s
 from nav_msgs.msg import Odometry
@@ -16,7 +15,6 @@ from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import Imu
 
 from inalign_core import simulate as sim
-from inalign_core import strapdown
 from inalign_nodes import cli
 from inalign_nodes.bagio import IMU_TYPE, MAG_TYPE, BagWriter, typestore
 from inalign_nodes.conversions import row_of
@@ -63,13 +61,8 @@ def _bag_rows(path: Path, topic: str, message_type: Any) -> dict[float, np.ndarr
 
 
 def test_replay_of_the_consumed_samples_reproduces_the_live_result_and_odometry(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path,
 ) -> None:
-    # The nodes run the compiled kernels; so does a replay whenever they load cheaply (the
-    # module built ahead of time) or the bag is long. This bag is short: the replay is made
-    # to take them in any case, as it does with the built module. (Without numba both sides
-    # run the numpy code.)
-    monkeypatch.setattr(strapdown, "compiled_pays_off", lambda _samples: True)
     params_file = _write_params(tmp_path / "params.yaml")
     with LiveGraph(
         tmp_path, scenario_source(SCENARIO, seed=7), SPEED, params_file=params_file

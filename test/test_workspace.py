@@ -46,7 +46,7 @@ def test_every_package_is_ament_python_format_3_with_its_rosdep_keys() -> None:
         assert (REPO_ROOT / "src" / package / "resource" / package).is_file()
         cfg = (REPO_ROOT / "src" / package / "setup.cfg").read_text()
         assert f"install_scripts=$base/lib/{package}" in cfg
-    assert _dependencies("inalign_core")[1] == {"python3-numpy", "python3-scipy"}
+    assert _dependencies("inalign_core")[1] == {"python3-numpy", "python3-scipy", "python3-numba"}
     driver = _dependencies("gx2_driver")[1]
     assert {"rclpy", "sensor_msgs", "python3-serial", "inalign_core"} <= driver
     nodes = _dependencies("inalign_nodes")[1]

@@ -16,7 +16,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
     ],
-    install_requires=["numpy", "scipy"],
+    install_requires=["numpy", "scipy", "numba"],
     python_requires=">=3.11",
     zip_safe=True,
     maintainer="inalign developers",

@@ -27,6 +27,7 @@ counted and never used; a gap in the stamps inside the static window ends it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -62,8 +63,8 @@ GRAVITY_TOLERANCE = 0.2
 # An uncalibrated accelerometer's scale error changes |f| at rest by this fraction of g
 # without any motion; the static detector tolerates it (with the bias σ) in the norm test.
 SCALE_TOLERANCE = 0.005
-# Rate estimation uses this many first stamp steps.
-_RATE_SAMPLES = 21
+# The IMU rate is estimated from this many first usable samples.
+RATE_SAMPLES = 21
 
 
 class AlignmentState(StrEnum):
@@ -312,6 +313,34 @@ class AlignmentResult:
         return doc
 
 
+def rate_from_stamps(stamps: npt.ArrayLike) -> float:
+    """The IMU rate from the stamps of the first :data:`RATE_SAMPLES` usable samples (finite,
+    in range, increasing): one over their median step, Hz."""
+    return float(1.0 / np.median(np.diff(np.asarray(stamps, dtype=np.float64)[:RATE_SAMPLES])))
+
+
+class RateEstimate:
+    """:func:`rate_from_stamps` fed one sample at a time, as a node gets them: samples that
+    are not usable are left out, as the Aligner leaves them out."""
+
+    def __init__(self) -> None:
+        self._stamps: list[float] = []
+        self.rate_hz: float | None = None
+
+    def add(self, stamp: float, gyro: Sequence[float], accel: Sequence[float]) -> None:
+        if self.rate_hz is not None:
+            return
+        values = (*gyro, *accel)
+        usable = all(map(math.isfinite, (stamp, *values))) and (
+            max(map(abs, accel)) <= MAX_ACCEL_M_S2 and max(map(abs, gyro)) <= MAX_GYRO_RAD_S
+        )
+        if not usable or (self._stamps and not stamp > self._stamps[-1]):
+            return
+        self._stamps.append(stamp)
+        if len(self._stamps) == RATE_SAMPLES:
+            self.rate_hz = rate_from_stamps(self._stamps)
+
+
 def gravity_sigma(noise: NoiseModel, gravity_m_s2: float) -> float:
     """How far |f| at rest may be from gravity without motion: bias and scale error, m/s²."""
     return math.hypot(float(np.max(noise.accel_bias_sigma_m_s2)), SCALE_TOLERANCE * gravity_m_s2)
@@ -423,11 +452,11 @@ class Aligner:
             self._startup.extend(
                 zip(t.tolist(), w, f, m, gaps.tolist(), w_raw, f_raw, m_raw, strict=True)
             )
-            if len(self._startup) < _RATE_SAMPLES:
+            if len(self._startup) < RATE_SAMPLES:
                 return None
             rows, self._startup = self._startup, []
-            # The first _RATE_SAMPLES samples, whatever the chunking (live == replay).
-            first = rows[:_RATE_SAMPLES]
+            # The first RATE_SAMPLES samples, whatever the chunking (live == replay).
+            first = rows[:RATE_SAMPLES]
             magnitude = float(np.median([np.linalg.norm(r[2]) for r in first]))
             if not 0.5 * self.gravity_m_s2 < magnitude < 1.5 * self.gravity_m_s2:
                 self._fail(
@@ -509,7 +538,7 @@ class Aligner:
     # --------------------------------------------------------------------- internals
 
     def _start_detector(self, stamps: FloatArray) -> None:
-        self.rate_hz = float(1.0 / np.median(np.diff(stamps)))
+        self.rate_hz = rate_from_stamps(stamps)
         cfg = self.config
         glrt = GlrtConfig.from_noise_model(
             self.noise,
@@ -732,8 +761,8 @@ class Aligner:
         self._flush_navigator()
         nav = self._navigator
         assert nav is not None
-        rejected = sum(nav.ekf.rejected.values())
-        accepted = sum(nav.ekf.accepted.values())
+        rejected = sum(nav.rejected.values())
+        accepted = sum(nav.accepted.values())
         if accepted == 0 or rejected > 0.05 * (accepted + rejected):
             self._fail(
                 f"diverging innovations: {rejected} of {accepted + rejected} updates rejected "

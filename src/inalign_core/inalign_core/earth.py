@@ -74,7 +74,8 @@ def gravity(lat_rad: npt.ArrayLike, h_m: npt.ArrayLike) -> FloatArray:
 
 
 def gravity_at(lat_rad: float, h_m: float) -> float:
-    """:func:`gravity` at one point, on Python floats (also compiled by numba)."""
+    """:func:`gravity` at one point, on floats (also compiled: it is written in the subset of
+    Python numba compiles)."""
     sl = math.sin(lat_rad)
     s2 = sl * sl
     g0 = GAMMA_E * (1.0 + _K_SOMIGLIANA * s2) / math.sqrt(1.0 - E2 * s2)

@@ -35,9 +35,12 @@ limit used by default.
 
 Discretisation (:func:`discretize`) is the Taylor series of the Van Loan solution,
 ``Phi = sum_k (F dt)^k / k!`` and ``Qd = int_0^dt Phi(s) Qc Phi(s)^T ds`` taken term by
-term; :func:`van_loan` computes the same pair exactly with a matrix exponential (C. F. Van
-Loan, "Computing integrals involving the matrix exponential", IEEE TAC 23(3), 1978) and is
-the reference it is tested against.
+term (C. F. Van Loan, "Computing integrals involving the matrix exponential", IEEE TAC
+23(3), 1978; the tests compare it with the exact solution by a matrix exponential); steps
+longer than a second are taken as a second's series doubled up (:func:`discretize_kernel`).
+
+The numerics are compiled kernels (:mod:`inalign_core.jit`) that fill arrays in place; the
+Navigator's loop calls them, and :class:`ErrorModel` wraps them for callers in Python.
 """
 
 from __future__ import annotations
@@ -45,7 +48,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -53,6 +55,7 @@ import numpy.typing as npt
 
 from inalign_core import earth
 from inalign_core.imu import NoiseModel
+from inalign_core.jit import kernel
 from inalign_core.types import FloatArray
 
 POS = slice(0, 3)
@@ -72,24 +75,13 @@ BiasModel = Literal["random_walk", "gauss_markov"]
 # Normal-gravity parameters of TR8350.2 eq. 4-1 and 4-3: Somigliana's k and m = ω²a²b/GM.
 _K_SOMIGLIANA = earth.B * earth.GAMMA_P / (earth.A * earth.GAMMA_E) - 1.0
 _M_GRAV = earth.OMEGA_E**2 * earth.A**2 * earth.B / earth.GM
-
-
-# (row, column) of the scalar entries of F, in the order ErrorModel.system_matrix lists them.
-_F_ENTRIES = (
-    (6, 7), (6, 8), (7, 6), (7, 8), (8, 6), (8, 7),
-    (6, 4), (7, 3), (8, 3),
-    (7, 1), (8, 1), (6, 2), (7, 2), (8, 2),
-    (3, 7), (3, 8), (4, 6), (4, 8), (5, 6), (5, 7),
-    (3, 3), (3, 4), (3, 5),
-    (4, 3), (4, 4), (4, 5),
-    (5, 3), (5, 4),
-    (3, 1), (4, 1), (5, 1),
-    (3, 2), (4, 2), (5, 2),
-    (0, 3), (1, 4), (2, 5),
-    (0, 0), (0, 1), (0, 2),
-    (1, 1), (1, 2),
-    (9, 9), (10, 10), (11, 11), (12, 12), (13, 13), (14, 14),
-)  # fmt: skip
+_A = earth.A
+_E2 = earth.E2
+_F_FLAT = earth.F
+_OMEGA_E = earth.OMEGA_E
+_GAMMA_E = earth.GAMMA_E
+# The longest step one series takes; longer ones are this step's result doubled up.
+MAX_SERIES_STEP_S = 1.0
 
 
 class ErrorModelError(ValueError):
@@ -175,87 +167,6 @@ def _gm_driving_psd(sigma: FloatArray, tau: FloatArray) -> FloatArray:
     return out
 
 
-def f_entries(
-    ve: float,
-    vn: float,
-    vu: float,
-    fe: float,
-    fn: float,
-    fu: float,
-    lat_rad: float,
-    h_m: float,
-    gd0: float,
-    gd1: float,
-    gd2: float,
-    ad0: float,
-    ad1: float,
-    ad2: float,
-) -> tuple[float, ...]:
-    """The entries of F at ``_F_ENTRIES``, in order, from the velocity and specific force
-    (ENU), the position and the bias decay rates (``ErrorModel.system_matrix``).
-
-    Scalar code in the subset numba compiles: the compiled filter epoch
-    (:mod:`inalign_core.filter_kernels`) builds F with the same function.
-    """
-    sl, cl = math.sin(lat_rad), math.cos(lat_rad)
-    tl = sl / cl
-    w2 = 1.0 - earth.E2 * sl * sl
-    rn = earth.A / math.sqrt(w2)
-    rm = rn * (1.0 - earth.E2) / w2
-    rmh, rnh = rm + h_m, rn + h_m
-    om = earth.OMEGA_E
-    # w_in = w_ie + w_en, and b = 2 w_ie + w_en (Coriolis plus transport rate).
-    a0, a1, a2 = -vn / rmh, om * cl + ve / rnh, om * sl + ve * tl / rnh
-    b0, b1, b2 = a0, a1 + om * cl, a2 + om * sl
-
-    # The scalar entries below are the products written out (this runs at the filter
-    # rate). Matrices: m_av = d(w_en)/d(dv); m_ie_p, m_en_p = d(w_ie)/d(dpos),
-    # d(w_en)/d(dpos) with dlat = dN / rmh, dh = dU.
-    # m_av = [[0, -1/rmh, 0], [1/rnh, 0, 0], [tan/rnh, 0, 0]]
-    # m_ie_p[:, N] = [0, -om sin/rmh, om cos/rmh]
-    # m_en_p[:, N] = [0, 0, ve sec^2/(rnh rmh)], m_en_p[:, U] = [vn/rmh^2, -ve/rnh^2,
-    #   -ve tan/rnh^2]
-
-    # Attitude: phi' = -[w_in x] phi + m_av dv + (m_ie_p + m_en_p) dpos - C_nb dbg.
-    p_n1 = -om * sl / rmh
-    p_n2 = om * cl / rmh
-    e_n2 = ve / (cl * cl * rnh * rmh)
-    e_u0, e_u1, e_u2 = vn / (rmh * rmh), -ve / (rnh * rnh), -ve * tl / (rnh * rnh)
-    # Velocity: dv' = [f x] phi + ([v x] m_av - [b x]) dv + [v x](2 m_ie_p + m_en_p) dpos
-    #   + dg + C_nb dba.
-    n11, n21 = 2.0 * p_n1, 2.0 * p_n2 + e_n2
-    # Normal gravity gradient: g_U = -g(lat, h), so dg_U = -dg/dlat dlat - dg/dh dh.
-    ks = 1.0 + _K_SOMIGLIANA * sl * sl
-    g0 = earth.GAMMA_E * ks / math.sqrt(w2)
-    dg_dh = g0 * (
-        -2.0 / earth.A * (1.0 + earth.F + _M_GRAV - 2.0 * earth.F * sl * sl)
-        + 6.0 * h_m / earth.A**2
-    )
-    dg0_dlat = g0 * 2.0 * sl * cl * (_K_SOMIGLIANA / ks + 0.5 * earth.E2 / w2)
-    # Position (metres in ENU): dN = rmh dlat, dE = rnh cos(lat) dlon, dU = dh; drn is
-    # d(rn)/d(lat) (the same term in rm cancels in the north row).
-    drn = rn * earth.E2 * sl * cl / w2
-    return (
-        # attitude rows 6..8
-        a2, -a1, -a2, a0, a1, -a0,
-        -1.0 / rmh, 1.0 / rnh, tl / rnh,
-        p_n1, p_n2 + e_n2, e_u0, e_u1, e_u2,
-        # velocity rows 3..5
-        -fu, fn, fu, -fe, -fn, fe,
-        (vn * tl - vu) / rnh, b2, -b1,
-        -ve * tl / rnh - b2, -vu / rmh, b0,
-        ve / rnh + b1, vn / rmh - b0,
-        -vu * n11 + vn * n21, -ve * n21, ve * n11 - dg0_dlat / rmh,
-        -vu * e_u1 + vn * e_u2, vu * e_u0 - ve * e_u2, -vn * e_u0 + ve * e_u1 - dg_dh,
-        # position rows 0..2
-        1.0, 1.0, 1.0,
-        vu / rnh + vn * (drn / rnh - tl) / rmh, ve * (tl - drn / rnh) / rmh, -ve / rnh,
-        vu / rmh, -vn / rmh,
-        # bias dynamics (zero for the random-walk model)
-        gd0, gd1, gd2, ad0, ad1, ad2,
-    )  # fmt: skip
-
-
 class ErrorModel:
     """System matrix F and noise density of the ENU phi-angle INS error model.
 
@@ -277,6 +188,15 @@ class ErrorModel:
         ``2 sigma^2 / tau`` (plus the rate random walk) but drops the decay, i.e. the
         ``t << tau`` limit of the Gauss-Markov process added to a random constant: the
         unobservable bias components never fall below their prior.
+
+    Attributes
+    ----------
+    n_states : 15 or 21
+    qc_const : (n, n) the attitude-free part of the noise density (bias and scale-factor
+        driving noise), read-only
+    gyro_white, accel_white : (3,) white-noise PSDs per body axis (ARW², VRW²), read-only
+    decay : (6,) decay rates of the gyro and accelerometer bias states, 1/s (zero for the
+        random-walk model), read-only
     """
 
     def __init__(
@@ -295,47 +215,30 @@ class ErrorModel:
         self.bias_model: BiasModel = bias_model
         self.n_states = N_WITH_SCALE if scale_factors else N_BASE
         n = self.n_states
-        self._gyro_white = noise.gyro_arw_rad_sqrt_s**2
-        self._accel_white = noise.accel_vrw_m_s_sqrt_s**2
-        self._gyro_bias_psd = (
+        gyro_bias_psd = (
             _gm_driving_psd(noise.gyro_bias_instability_rad_s, noise.gyro_bias_tau_s)
             + noise.gyro_rrw_rad_s_sqrt_s**2
         )
-        self._accel_bias_psd = (
+        accel_bias_psd = (
             _gm_driving_psd(noise.accel_bias_instability_m_s2, noise.accel_bias_tau_s)
             + noise.accel_rrw_m_s2_sqrt_s**2
         )
+        decay = np.zeros(6)
         if bias_model == "gauss_markov":
-            self._gyro_decay = -1.0 / noise.gyro_bias_tau_s
-            self._accel_decay = -1.0 / noise.accel_bias_tau_s
-        else:
-            self._gyro_decay = np.zeros(3)
-            self._accel_decay = np.zeros(3)
-        # Constant part of Qc: the bias and scale-factor blocks do not depend on attitude.
-        self._qc_const = np.zeros((n, n))
-        self._qc_const[GYRO_BIAS, GYRO_BIAS] = np.diag(self._gyro_bias_psd)
-        self._qc_const[ACCEL_BIAS, ACCEL_BIAS] = np.diag(self._accel_bias_psd)
+            decay[0:3] = -1.0 / noise.gyro_bias_tau_s
+            decay[3:6] = -1.0 / noise.accel_bias_tau_s
+        qc = np.zeros((n, n))
+        qc[GYRO_BIAS, GYRO_BIAS] = np.diag(gyro_bias_psd)
+        qc[ACCEL_BIAS, ACCEL_BIAS] = np.diag(accel_bias_psd)
         if scale_factors:
-            self._qc_const[GYRO_SCALE, GYRO_SCALE] = np.diag(noise.gyro_scale_rw_sqrt_s**2)
-            self._qc_const[ACCEL_SCALE, ACCEL_SCALE] = np.diag(noise.accel_scale_rw_sqrt_s**2)
-        self._f_index = np.ravel_multi_index(np.array(_F_ENTRIES).T, (n, n))
-        self._gyro_isotropic = bool(np.all(self._gyro_white == self._gyro_white[0]))
-        self._accel_isotropic = bool(np.all(self._accel_white == self._accel_white[0]))
-
-    @property
-    def noise_parts(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """What :meth:`noise_density` and :meth:`system_matrix` are built from (read-only):
-        the attitude-free part of Qc (n, n), the gyro and accelerometer white-noise PSDs (3,)
-        each, and the bias decay rates (6,: gyro, accelerometer; zero for random walk)."""
-        parts = (
-            self._qc_const.copy(),
-            np.array(self._gyro_white, dtype=np.float64),
-            np.array(self._accel_white, dtype=np.float64),
-            np.concatenate([self._gyro_decay, self._accel_decay]).astype(np.float64),
-        )
-        for part in parts:
+            qc[GYRO_SCALE, GYRO_SCALE] = np.diag(noise.gyro_scale_rw_sqrt_s**2)
+            qc[ACCEL_SCALE, ACCEL_SCALE] = np.diag(noise.accel_scale_rw_sqrt_s**2)
+        self.qc_const = qc
+        self.gyro_white = np.array(noise.gyro_arw_rad_sqrt_s**2, dtype=np.float64)
+        self.accel_white = np.array(noise.accel_vrw_m_s_sqrt_s**2, dtype=np.float64)
+        self.decay = decay
+        for part in (self.qc_const, self.gyro_white, self.accel_white, self.decay):
             part.flags.writeable = False
-        return parts
 
     def system_matrix(
         self,
@@ -347,9 +250,8 @@ class ErrorModel:
         *,
         omega_ib_flu_rad_s: FloatArray | None = None,
         f_flu_m_s2: FloatArray | None = None,
-        out: FloatArray | None = None,
     ) -> FloatArray:
-        """Continuous-time system matrix F of ``dx/dt = F x + G w``.
+        """Continuous-time system matrix F of ``dx/dt = F x + G w`` (:func:`system_matrix`).
 
         Parameters
         ----------
@@ -360,114 +262,53 @@ class ErrorModel:
         h_m : ellipsoidal height, m
         omega_ib_flu_rad_s : (3,) body rate, rad/s (only with scale factors)
         f_flu_m_s2 : (3,) specific force in the body frame, m/s^2 (only with scale factors)
-        out : (n, n) optional array to fill in place (its other entries are overwritten)
 
         Returns
         -------
         (n, n) ndarray, 1/s
         """
-        n = self.n_states
-        if out is None:
-            F = np.zeros((n, n))
-        else:
-            F = out
-            F.fill(0.0)
-        gd, ad = self._gyro_decay, self._accel_decay
-        # The entries in the order of _F_ENTRIES (one assignment: this runs at the filter rate).
-        F.flat[self._f_index] = f_entries(
-            float(v_enu_m_s[0]),
-            float(v_enu_m_s[1]),
-            float(v_enu_m_s[2]),
-            float(f_enu_m_s2[0]),
-            float(f_enu_m_s2[1]),
-            float(f_enu_m_s2[2]),
-            lat_rad,
-            h_m,
-            float(gd[0]),
-            float(gd[1]),
-            float(gd[2]),
-            float(ad[0]),
-            float(ad[1]),
-            float(ad[2]),
+        if self.scale_factors and (omega_ib_flu_rad_s is None or f_flu_m_s2 is None):
+            raise ErrorModelError("the scale-factor model needs omega_ib_flu_rad_s and f_flu_m_s2")
+        F = np.zeros((self.n_states, self.n_states))
+        system_matrix(
+            F,
+            np.ascontiguousarray(C_enu_flu, dtype=np.float64),
+            np.asarray(f_enu_m_s2, dtype=np.float64),
+            np.asarray(v_enu_m_s, dtype=np.float64),
+            float(lat_rad),
+            float(h_m),
+            np.asarray(self.decay),
+            np.zeros(3) if omega_ib_flu_rad_s is None else np.asarray(omega_ib_flu_rad_s, float),
+            np.zeros(3) if f_flu_m_s2 is None else np.asarray(f_flu_m_s2, float),
         )
-        F[ATT, GYRO_BIAS] = -C_enu_flu
-        F[VEL, ACCEL_BIAS] = C_enu_flu
-
-        if self.scale_factors:
-            if omega_ib_flu_rad_s is None or f_flu_m_s2 is None:
-                raise ErrorModelError(
-                    "the scale-factor model needs omega_ib_flu_rad_s and f_flu_m_s2"
-                )
-            F[ATT, GYRO_SCALE] = -C_enu_flu * np.asarray(omega_ib_flu_rad_s)[None, :]
-            F[VEL, ACCEL_SCALE] = C_enu_flu * np.asarray(f_flu_m_s2)[None, :]
         return F
 
     def gyro_noise_cross_covariance(
         self, F: FloatArray, C_enu_flu: FloatArray, dt: float
     ) -> FloatArray:
-        """Correlation of a step's process noise with the gyro noise averaged over the step.
-
-        With ``w`` the process noise accumulated over a prediction step of ``dt`` and ``v``
-        the white gyro noise averaged over the same step (the noise of a zero-rate
-        measurement formed from those samples), ``E[w v^T] = (1/dt) int_0^dt Phi(dt - s)
-        G_g q ds = (I + F dt/2 + F^2 dt^2/6 + F^3 dt^3/24) G_g q`` (series to the same order
-        as the order-3 discretisation), where ``G_g = -C_nb`` on the attitude rows and ``q``
-        the ARW^2 per axis.
-
-        Parameters
-        ----------
-        F : (n, n) system matrix of the step
-        C_enu_flu : (3, 3) attitude over the step
-        dt : step, s
-
-        Returns
-        -------
-        (n, 3) ndarray, state unit times rad/s
-        """
-        n = self.n_states
-        Gq = np.zeros((n, 3))
-        Gq[ATT, :] = -C_enu_flu * self._gyro_white[None, :]
-        FGq = np.dot(F, Gq)
-        F2Gq = np.dot(F, FGq)
-        out: FloatArray = (
-            Gq + FGq * (0.5 * dt) + F2Gq * (dt * dt / 6.0) + np.dot(F, F2Gq) * (dt**3 / 24.0)
+        """Correlation of a step's process noise with the gyro noise averaged over the step
+        (:func:`gyro_noise_cross_covariance`), (n, 3)."""
+        M = np.empty((self.n_states, 3))
+        gyro_noise_cross_covariance(
+            M,
+            np.ascontiguousarray(F, dtype=np.float64),
+            np.ascontiguousarray(C_enu_flu, dtype=np.float64),
+            np.asarray(self.gyro_white),
+            float(dt),
         )
-        return out
+        return M
 
     def noise_density(self, C_enu_flu: FloatArray) -> FloatArray:
-        """Continuous-time process noise density ``G Qc G^T``.
-
-        The gyro white noise enters the attitude error through ``-C_nb`` and the
-        accelerometer white noise the velocity error through ``C_nb``; the bias and
-        scale-factor states are driven directly.
-
-        Parameters
-        ----------
-        C_enu_flu : (3, 3) body-to-ENU attitude
-
-        Returns
-        -------
-        (n, n) ndarray; units of the state squared per second
-        """
-        Q = self._qc_const.copy()
-        if self._gyro_isotropic:
-            Q[6, 6] = Q[7, 7] = Q[8, 8] = self._gyro_white[0]
-        else:
-            Q[ATT, ATT] = (C_enu_flu * self._gyro_white[None, :]) @ C_enu_flu.T
-        if self._accel_isotropic:
-            Q[3, 3] = Q[4, 4] = Q[5, 5] = self._accel_white[0]
-        else:
-            Q[VEL, VEL] = (C_enu_flu * self._accel_white[None, :]) @ C_enu_flu.T
-        return Q
-
-
-@lru_cache(maxsize=8)
-def _hilbert(m: int) -> FloatArray:
-    """The m x m Hilbert matrix ``1 / (j + k + 1)`` (read-only)."""
-    j = np.arange(float(m))
-    H = 1.0 / (j[:, None] + j[None, :] + 1.0)
-    H.flags.writeable = False
-    return H
+        """Continuous-time process noise density ``G Qc G^T`` (:func:`noise_density`), (n, n)."""
+        Qc = np.empty((self.n_states, self.n_states))
+        noise_density(
+            Qc,
+            np.asarray(self.qc_const),
+            np.ascontiguousarray(C_enu_flu, dtype=np.float64),
+            np.asarray(self.gyro_white),
+            np.asarray(self.accel_white),
+        )
+        return Qc
 
 
 def discretize(
@@ -499,70 +340,261 @@ def discretize(
     if order < 1:
         raise ErrorModelError(f"series order must be at least 1, got {order}")
     n = F.shape[0]
-    if order == 2:
-        # The general loop below written out for the order used at the filter rate.
-        dt2, dt3 = dt * dt, dt * dt * dt
-        F2 = np.dot(F, F)
-        Phi = F * dt
-        Phi += F2 * (0.5 * dt2)
-        Phi.flat[:: n + 1] += 1.0
-        A1 = np.dot(F, Qc)
-        A2 = np.dot(F, A1)
-        B0 = Qc * dt
-        B0 += A1 * (0.5 * dt2)
-        B0 += A2 * (dt3 / 6.0)
-        B1 = Qc * (0.5 * dt2)
-        B1 += A1 * (dt3 / 3.0)
-        B1 += A2 * (dt2 * dt2 / 8.0)
-        B2 = Qc * (dt3 / 6.0)
-        B2 += A1 * (dt2 * dt2 / 8.0)
-        B2 += A2 * (dt2 * dt3 / 20.0)
-        Qd = B0
-        Qd += np.dot(B1, F.T)
-        Qd += np.dot(B2, F2.T)
-    else:
-        # G_j = (F dt)^j / j!, so F^j Qc F^kT dt^(j+k+1) / (j! k! (j+k+1)) = dt G_j Qc G_k^T
-        # / (j+k+1): the coefficients form a Hilbert matrix, and the double sum is three
-        # matrix products over the stacked powers.
-        G = np.empty((order + 1, n, n))
-        G[0] = np.eye(n)
-        np.multiply(F, dt, out=G[1])
-        for k in range(2, order + 1):
-            np.dot(G[k - 1], G[1], out=G[k])
-            G[k] *= 1.0 / k
-        Phi = G.sum(axis=0)
-        B = np.dot(_hilbert(order + 1), np.matmul(G, Qc).reshape(order + 1, n * n))
-        Qd = np.matmul(B.reshape(order + 1, n, n), G.transpose(0, 2, 1)).sum(axis=0)
-        Qd *= dt
-    Qd += Qd.T
-    Qd *= 0.5
+    Phi = np.empty((n, n))
+    Qd = np.empty((n, n))
+    series(
+        np.ascontiguousarray(F, dtype=np.float64),
+        np.ascontiguousarray(Qc, dtype=np.float64),
+        float(dt),
+        int(order),
+        Phi,
+        Qd,
+    )
     return Phi, Qd
 
 
-def van_loan(F: FloatArray, Qc: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
-    """Exact ``Phi = expm(F dt)`` and ``Qd = int_0^dt Phi(s) Qc Phi(s)^T ds`` (Van Loan 1978).
+# --- compiled kernels -------------------------------------------------------------------
 
-    Parameters
-    ----------
-    F : (n, n) system matrix, 1/s
-    Qc : (n, n) noise density ``G Qc G^T``
-    dt : step, s (> 0)
 
-    Returns
-    -------
-    Phi : (n, n)
-    Qd : (n, n), symmetric
+@kernel
+def matmul(a: FloatArray, b: FloatArray, out: FloatArray) -> None:
+    """``out = a @ b``, skipping the zeros of ``a`` (the system matrix is sparse); ``b`` may
+    be a transposed view (``a @ c.T``). Sums run in a fixed order: the same numbers for the
+    same inputs on any host."""
+    rows, inner = a.shape
+    cols = b.shape[1]
+    for i in range(rows):
+        for j in range(cols):
+            out[i, j] = 0.0
+        for k in range(inner):
+            aik = a[i, k]
+            if aik != 0.0:
+                for j in range(cols):
+                    out[i, j] += aik * b[k, j]
+
+
+@kernel
+def system_matrix(
+    F: FloatArray,
+    C: FloatArray,
+    f_n: FloatArray,
+    v: FloatArray,
+    lat: float,
+    h: float,
+    decay: FloatArray,
+    w_b: FloatArray,
+    f_b: FloatArray,
+) -> None:
+    """F of the phi-angle model into ``F`` (n, n; 15 or 21 states), every entry written.
+
+    ``C`` (3, 3) the body-to-ENU attitude, ``f_n`` (3,) the specific force in ENU, ``v``
+    (3,) the velocity, ``lat``, ``h`` the position, ``decay`` (6,) the bias decay rates;
+    with scale-factor states, ``w_b`` and ``f_b`` (3,) the body rate and specific force.
+    The scalar entries are the matrix products of the module docstring written out.
     """
-    if not dt > 0.0 or not math.isfinite(dt):
-        raise ErrorModelError(f"discretisation step must be positive and finite, got {dt}")
     n = F.shape[0]
-    M = np.zeros((2 * n, 2 * n))
-    M[:n, :n] = -F
-    M[:n, n:] = Qc
-    M[n:, n:] = F.T
-    import scipy.linalg  # here: it takes a tenth of a second to import
+    for i in range(n):
+        for j in range(n):
+            F[i, j] = 0.0
+    ve, vn, vu = v[0], v[1], v[2]
+    fe, fn, fu = f_n[0], f_n[1], f_n[2]
+    sl, cl = math.sin(lat), math.cos(lat)
+    tl = sl / cl
+    w2 = 1.0 - _E2 * sl * sl
+    rn = _A / math.sqrt(w2)
+    rm = rn * (1.0 - _E2) / w2
+    rmh, rnh = rm + h, rn + h
+    om = _OMEGA_E
+    # w_in = w_ie + w_en, and b = 2 w_ie + w_en (Coriolis plus transport rate).
+    a0, a1, a2 = -vn / rmh, om * cl + ve / rnh, om * sl + ve * tl / rnh
+    b0, b1, b2 = a0, a1 + om * cl, a2 + om * sl
+    # m_av = d(w_en)/d(dv) = [[0, -1/rmh, 0], [1/rnh, 0, 0], [tan/rnh, 0, 0]];
+    # m_ie_p, m_en_p = d(w_ie)/d(dpos), d(w_en)/d(dpos) with dlat = dN / rmh, dh = dU:
+    # m_ie_p[:, N] = [0, -om sin/rmh, om cos/rmh], m_en_p[:, N] = [0, 0, ve sec^2/(rnh rmh)],
+    # m_en_p[:, U] = [vn/rmh^2, -ve/rnh^2, -ve tan/rnh^2].
+    p_n1 = -om * sl / rmh
+    p_n2 = om * cl / rmh
+    e_n2 = ve / (cl * cl * rnh * rmh)
+    e_u0, e_u1, e_u2 = vn / (rmh * rmh), -ve / (rnh * rnh), -ve * tl / (rnh * rnh)
+    # Attitude: phi' = -[w_in x] phi + m_av dv + (m_ie_p + m_en_p) dpos - C_nb dbg.
+    F[6, 7], F[6, 8], F[7, 6], F[7, 8], F[8, 6], F[8, 7] = a2, -a1, -a2, a0, a1, -a0
+    F[6, 4], F[7, 3], F[8, 3] = -1.0 / rmh, 1.0 / rnh, tl / rnh
+    F[7, 1], F[8, 1] = p_n1, p_n2 + e_n2
+    F[6, 2], F[7, 2], F[8, 2] = e_u0, e_u1, e_u2
+    # Velocity: dv' = [f x] phi + ([v x] m_av - [b x]) dv + [v x](2 m_ie_p + m_en_p) dpos
+    #   + dg + C_nb dba.
+    F[3, 7], F[3, 8], F[4, 6], F[4, 8], F[5, 6], F[5, 7] = -fu, fn, fu, -fe, -fn, fe
+    F[3, 3], F[3, 4], F[3, 5] = (vn * tl - vu) / rnh, b2, -b1
+    F[4, 3], F[4, 4], F[4, 5] = -ve * tl / rnh - b2, -vu / rmh, b0
+    F[5, 3], F[5, 4] = ve / rnh + b1, vn / rmh - b0
+    n11, n21 = 2.0 * p_n1, 2.0 * p_n2 + e_n2
+    # Normal gravity gradient: g_U = -g(lat, h), so dg_U = -dg/dlat dlat - dg/dh dh.
+    ks = 1.0 + _K_SOMIGLIANA * sl * sl
+    g0 = _GAMMA_E * ks / math.sqrt(w2)
+    dg_dh = g0 * (
+        -2.0 / _A * (1.0 + _F_FLAT + _M_GRAV - 2.0 * _F_FLAT * sl * sl) + 6.0 * h / (_A * _A)
+    )
+    dg0_dlat = g0 * 2.0 * sl * cl * (_K_SOMIGLIANA / ks + 0.5 * _E2 / w2)
+    F[3, 1], F[4, 1], F[5, 1] = -vu * n11 + vn * n21, -ve * n21, ve * n11 - dg0_dlat / rmh
+    F[3, 2] = -vu * e_u1 + vn * e_u2
+    F[4, 2] = vu * e_u0 - ve * e_u2
+    F[5, 2] = -vn * e_u0 + ve * e_u1 - dg_dh
+    # Position (metres in ENU): dN = rmh dlat, dE = rnh cos(lat) dlon, dU = dh; drn is
+    # d(rn)/d(lat) (the same term in rm cancels in the north row).
+    drn = rn * _E2 * sl * cl / w2
+    F[0, 3], F[1, 4], F[2, 5] = 1.0, 1.0, 1.0
+    F[0, 0] = vu / rnh + vn * (drn / rnh - tl) / rmh
+    F[0, 1] = ve * (tl - drn / rnh) / rmh
+    F[0, 2] = -ve / rnh
+    F[1, 1], F[1, 2] = vu / rmh, -vn / rmh
+    for i in range(3):
+        F[9 + i, 9 + i] = decay[i]
+        F[12 + i, 12 + i] = decay[3 + i]
+        for j in range(3):
+            F[6 + i, 9 + j] = -C[i, j]
+            F[3 + i, 12 + j] = C[i, j]
+    if n == 21:
+        for i in range(3):
+            for j in range(3):
+                F[6 + i, 15 + j] = -C[i, j] * w_b[j]
+                F[3 + i, 18 + j] = C[i, j] * f_b[j]
 
-    E = scipy.linalg.expm(M * dt)
-    Phi = E[n:, n:].T
-    Qd = Phi @ E[:n, n:]
-    return np.ascontiguousarray(Phi), 0.5 * (Qd + Qd.T)
+
+@kernel
+def noise_density(
+    Qc: FloatArray,
+    qc_const: FloatArray,
+    C: FloatArray,
+    gyro_white: FloatArray,
+    accel_white: FloatArray,
+) -> None:
+    """``G Qc G^T`` into ``Qc`` (n, n): the gyro white noise enters the attitude error through
+    ``-C_nb`` and the accelerometer's the velocity error through ``C_nb``, both rotated into
+    ENU (``C diag(psd) C^T``); the bias and scale-factor states are driven directly
+    (``qc_const``)."""
+    n = Qc.shape[0]
+    for i in range(n):
+        for j in range(n):
+            Qc[i, j] = qc_const[i, j]
+    gyro_isotropic = gyro_white[0] == gyro_white[1] and gyro_white[1] == gyro_white[2]
+    accel_isotropic = accel_white[0] == accel_white[1] and accel_white[1] == accel_white[2]
+    for i in range(3):
+        for j in range(3):
+            if gyro_isotropic:
+                Qc[6 + i, 6 + j] = gyro_white[0] if i == j else 0.0
+            else:
+                q = 0.0
+                for k in range(3):
+                    q += C[i, k] * gyro_white[k] * C[j, k]
+                Qc[6 + i, 6 + j] = q
+            if accel_isotropic:
+                Qc[3 + i, 3 + j] = accel_white[0] if i == j else 0.0
+            else:
+                q = 0.0
+                for k in range(3):
+                    q += C[i, k] * accel_white[k] * C[j, k]
+                Qc[3 + i, 3 + j] = q
+
+
+@kernel
+def gyro_noise_cross_covariance(
+    M: FloatArray, F: FloatArray, C: FloatArray, gyro_white: FloatArray, dt: float
+) -> None:
+    """Correlation of a step's process noise with the gyro noise averaged over it, into ``M``.
+
+    With ``w`` the process noise accumulated over a prediction step of ``dt`` and ``v`` the
+    white gyro noise averaged over the same step (the noise of a zero-rate measurement
+    formed from those samples), ``E[w v^T] = (1/dt) int_0^dt Phi(dt - s) G_g q ds = (I + F
+    dt/2 + F^2 dt^2/6 + F^3 dt^3/24) G_g q`` (series to the order of the order-3
+    discretisation), where ``G_g = -C_nb`` on the attitude rows and ``q`` the ARW² per
+    axis. ``M`` (n, 3), state unit times rad/s.
+    """
+    n = F.shape[0]
+    Gq = np.zeros((n, 3))
+    for i in range(3):
+        for a in range(3):
+            Gq[6 + i, a] = -C[i, a] * gyro_white[a]
+    FGq = np.empty((n, 3))
+    F2Gq = np.empty((n, 3))
+    F3Gq = np.empty((n, 3))
+    matmul(F, Gq, FGq)
+    matmul(F, FGq, F2Gq)
+    matmul(F, F2Gq, F3Gq)
+    c1, c2, c3 = 0.5 * dt, dt * dt / 6.0, dt * dt * dt / 24.0
+    for i in range(n):
+        for a in range(3):
+            M[i, a] = Gq[i, a] + FGq[i, a] * c1 + F2Gq[i, a] * c2 + F3Gq[i, a] * c3
+
+
+@kernel
+def series(
+    F: FloatArray, Qc: FloatArray, T: float, order: int, Phi: FloatArray, Qd: FloatArray
+) -> None:
+    """The truncated Van Loan series of :func:`discretize` into ``Phi`` and ``Qd`` (n, n).
+
+    ``G_j = (F T)^j / j!``, ``Phi = sum G_j``, ``Qd = T sum_jk G_j Qc G_k^T / (j + k + 1)``
+    (the coefficients of the double sum form a Hilbert matrix), symmetrised.
+    """
+    n = F.shape[0]
+    G = np.empty((order + 1, n, n))
+    for i in range(n):
+        for j in range(n):
+            G[0, i, j] = 1.0 if i == j else 0.0
+            G[1, i, j] = F[i, j] * T
+    for k in range(2, order + 1):
+        matmul(G[k - 1], G[1], G[k])
+        G[k] *= 1.0 / k
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(order + 1):
+                s += G[k, i, j]
+            Phi[i, j] = s
+    # H_j = Qc G_j^T = (G_j Qc)^T: the noise density, symmetric and mostly zero, on the
+    # left, where matmul skips its zeros.
+    H = np.empty((order + 1, n, n))
+    for j in range(order + 1):
+        matmul(Qc, G[j].T, H[j])
+    Bt = np.empty((n, n))
+    C = np.empty((n, n))
+    acc = np.zeros((n, n))
+    for k in range(order + 1):
+        # B_k^T = sum_j H_j / (j + k + 1); Qd gets G_k B_k^T.
+        Bt[:, :] = 0.0
+        for j in range(order + 1):
+            Bt += H[j] * (1.0 / (j + k + 1))
+        matmul(G[k], Bt, C)
+        acc += C
+    for i in range(n):
+        for j in range(n):
+            Qd[i, j] = T * 0.5 * (acc[i, j] + acc[j, i])
+
+
+@kernel
+def discretize_kernel(
+    F: FloatArray, Qc: FloatArray, T: float, Phi: FloatArray, Qd: FloatArray
+) -> None:
+    """``Phi`` and ``Qd`` of a filter step of ``T`` seconds, into the (n, n) arrays.
+
+    The order-2 series up to 50 ms, order 3 up to :data:`MAX_SERIES_STEP_S`; a longer step
+    is ``2^k`` steps of ``T / 2^k`` (at most that long) by doubling, ``Phi(2t) = Phi(t)^2``
+    and ``Qd(2t) = Phi(t) Qd(t) Phi(t)^T + Qd(t)``, exact for a constant F.
+    """
+    doublings = 0
+    t = T
+    while t > MAX_SERIES_STEP_S:
+        t *= 0.5
+        doublings += 1
+    series(F, Qc, t, 2 if t <= 0.05 else 3, Phi, Qd)
+    if doublings:
+        n = F.shape[0]
+        X = np.empty((n, n))
+        Y = np.empty((n, n))
+        for _ in range(doublings):
+            matmul(Phi, Qd, X)
+            matmul(Phi, X.T, Y)
+            for i in range(n):
+                for j in range(n):
+                    Qd[i, j] = 0.5 * (Y[i, j] + Y[j, i]) + Qd[i, j]
+            matmul(Phi, Phi, X)
+            Phi[:, :] = X

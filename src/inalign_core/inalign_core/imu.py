@@ -203,7 +203,14 @@ def _apply(
     if identity:
         # No correction: the readings as they are (a copy, as the product would be).
         return arr.copy()
-    return np.asarray((arr - bias) @ matrix.T, dtype=np.float64)
+    # Written out per component rather than as a matrix product: BLAS picks its kernel by
+    # the CPU and the number of rows, and a sample must get the same numbers alone or in a
+    # block, on any host.
+    d = arr - bias
+    out = np.empty(d.shape)
+    for i in range(3):
+        out[..., i] = matrix[i, 0] * d[..., 0] + matrix[i, 1] * d[..., 1] + matrix[i, 2] * d[..., 2]
+    return out
 
 
 def _is_identity(matrix: FloatArray, bias: FloatArray) -> bool:

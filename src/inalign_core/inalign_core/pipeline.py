@@ -11,7 +11,6 @@ unaided after alignment, as the paper did.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,7 +154,7 @@ class NavigationSession:
         early = t <= self.start_s + SAME_STAMP_S
         if early.any():
             # The alignment's last sample (its state is the start) and older ones.
-            self.navigator.stats.before_start += int(np.count_nonzero(early))
+            self.navigator.count_before_start(int(np.count_nonzero(early)))
             keep = ~early
             t, gyro, accel = t[keep], gyro[keep], accel[keep]
             mag = None if mag is None else mag[keep]
@@ -193,47 +192,6 @@ class NavigationSession:
                 static = self._detector_some(t, w, f, usable)
             self.static_samples += int(np.count_nonzero(static))
         return self.navigator.process(t, w, f, m, static)
-
-    def process_sample(
-        self,
-        stamp_s: float,
-        gyro_rad_s: Sequence[float],
-        accel_m_s2: Sequence[float],
-        mag_t: Sequence[float] | None = None,
-    ) -> NavOutput:
-        """:meth:`process` of one raw sample given as floats: the same outputs, counts and
-        state, for a live node at the IMU rate.
-
-        A clean sample after the last one takes its decisions on floats and reaches the
-        Navigator as floats (:meth:`Navigator.process_sample`); any other goes through
-        :meth:`process`, which drops and counts it. Calibrations are applied to the sample
-        as a one-row array, as :meth:`process` applies them.
-        """
-        cal, same = self.calibration, self._uncorrected
-        gyro, accel = list(gyro_rad_s), list(accel_m_s2)
-        if not (same[0] and same[1]):
-            with np.errstate(invalid="ignore", over="ignore"):
-                if not same[0]:
-                    gyro = cal.apply_gyro([gyro])[0].tolist()
-                if not same[1]:
-                    accel = cal.apply_accel([accel])[0].tolist()
-        if (
-            not stamp_s > self.start_s + SAME_STAMP_S
-            or not all(map(math.isfinite, (stamp_s, *gyro, *accel)))
-            or (self._detector is not None and not stamp_s > self._last_stamp)
-        ):
-            return self.process(
-                [stamp_s], [gyro_rad_s], [accel_m_s2], None if mag_t is None else [mag_t]
-            )
-        mag = None if mag_t is None else list(mag_t)
-        if mag is not None and not same[2] and all(map(math.isfinite, mag)):
-            mag = cal.apply_mag([mag])[0].tolist()
-        static = False
-        if self._detector is not None:
-            self._last_stamp = stamp_s
-            static = self._detector.update_one(gyro, accel)
-            self.static_samples += static
-        return self.navigator.process_sample(stamp_s, gyro, accel, mag, static)
 
     def _detector_some(
         self, t: FloatArray, w: FloatArray, f: FloatArray, usable: npt.NDArray[np.bool_]

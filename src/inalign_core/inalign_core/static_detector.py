@@ -49,23 +49,17 @@ identical statistics and decisions for any chunking of the same samples.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core import chi2, filter_kernels, strapdown
+from inalign_core import chi2
 from inalign_core.imu import STANDARD_GRAVITY_M_S2, ImuSample, NoiseModel
+from inalign_core.jit import kernel
 from inalign_core.types import FloatArray
 
 BoolArray = npt.NDArray[np.bool_]
-
-# With at most this many windows in a call (streaming, sample by sample), each window is summed
-# on its own; with more, the sums run offset by offset over all windows at once (O(N) memory,
-# W array operations). Both add each window's samples in the same order, oldest first, so
-# they give bit-identical sums and the streaming and batch detectors agree exactly.
-_FEW_WINDOWS = 8
 
 
 class StaticDetectorError(ValueError):
@@ -102,6 +96,8 @@ class GlrtConfig:
         Rest periods shorter than this are dropped, s.
     max_gap_s : float
         Non-static gaps of at most this length inside a rest are bridged, s.
+    kernel_settings : ndarray, shape (9,)
+        The parameters as :func:`glrt_windows` takes them (derived, not given).
     """
 
     window: int
@@ -114,6 +110,7 @@ class GlrtConfig:
     gravity_tolerance_m_s2: float = 0.0
     min_rest_s: float = 1.0
     max_gap_s: float = 0.25
+    kernel_settings: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if int(self.window) != self.window or self.window < 2:
@@ -138,6 +135,16 @@ class GlrtConfig:
         if bias.shape != (3,) or not np.all(np.isfinite(bias)):
             raise StaticDetectorError(f"gyro_bias_rad_s must be 3 finite numbers, got {bias}")
         object.__setattr__(self, "gyro_bias_rad_s", bias.copy())
+        settings = [
+            float(self.window),
+            *bias.tolist(),
+            self.gyro_bias_tolerance_rad_s,
+            self.gravity_m_s2,
+            self.gravity_tolerance_m_s2,
+            self.sigma_gyro_rad_s**2,
+            self.sigma_accel_m_s2**2,
+        ]
+        object.__setattr__(self, "kernel_settings", np.array(settings))
 
     @classmethod
     def from_noise_model(
@@ -306,40 +313,6 @@ def _check_samples(
     return t, g, a
 
 
-def _window_sums(x: FloatArray, window: int) -> FloatArray:
-    """Sums over every window of ``window`` consecutive rows, each added oldest first.
-
-    x : (N, ...) -> (N - window + 1, ...)
-    """
-    m = x.shape[0] - window + 1
-    if m <= _FEW_WINDOWS:
-        # accumulate is sequential along axis 0: the same order as the loop below.
-        return np.stack([np.add.accumulate(x[j : j + window], axis=0)[-1] for j in range(m)])
-    acc = x[:m].copy()
-    for j in range(1, window):
-        acc += x[j : j + m]
-    return acc
-
-
-def _squared_norms(v: FloatArray) -> FloatArray:
-    """``|v_k|²`` of rows (M, 3), in a fixed order of operations; (M,)."""
-    return np.asarray(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
-
-
-def _window_deviation_sums(a: FloatArray, mean: FloatArray, window: int) -> FloatArray:
-    """``Σ_i |a_i - mean_k|²`` over each window k, added oldest first; (M,)."""
-    m = mean.shape[0]
-    if m <= _FEW_WINDOWS:
-        out = np.empty(m)
-        for j in range(m):
-            out[j] = np.add.accumulate(_squared_norms(a[j : j + window] - mean[j]))[-1]
-        return out
-    acc = np.zeros(m)
-    for j in range(window):
-        acc += _squared_norms(a[j : j + m] - mean)
-    return acc
-
-
 def glrt_statistic(
     gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike, config: GlrtConfig
 ) -> FloatArray:
@@ -356,25 +329,58 @@ def glrt_statistic(
     ndarray, shape (max(N - W + 1, 0),)
         Element j is the window of samples j ... j + W - 1.
     """
-    g = np.asarray(gyro_rad_s, dtype=np.float64)
-    a = np.asarray(accel_m_s2, dtype=np.float64)
+    g = np.ascontiguousarray(gyro_rad_s, dtype=np.float64)
+    a = np.ascontiguousarray(accel_m_s2, dtype=np.float64)
     w = config.window
     if g.shape[0] < w:
         return np.empty(0)
-    dg = g - config.gyro_bias_rad_s
-    mean_g = _window_sums(dg, w) / w
-    mean_a = _window_sums(a, w) / w
-    norm_g = np.sqrt(_squared_norms(mean_g))
-    norm_a = np.sqrt(_squared_norms(mean_a))
-    # Spread about the window means, plus the dead-zoned mean terms (module docstring).
-    excess_g = np.maximum(norm_g - config.gyro_bias_tolerance_rad_s, 0.0)
-    excess_a = np.maximum(np.abs(norm_a - config.gravity_m_s2) - config.gravity_tolerance_m_s2, 0.0)
-    s_gyro = _window_deviation_sums(dg, mean_g, w) + w * excess_g * excess_g
-    s_accel = _window_deviation_sums(a, mean_a, w) + w * excess_a * excess_a
-    return np.asarray(
-        (s_gyro / config.sigma_gyro_rad_s**2 + s_accel / config.sigma_accel_m_s2**2) / w,
-        dtype=np.float64,
-    )
+    out = np.empty(g.shape[0] - w + 1)
+    glrt_windows(g, a, config.kernel_settings, out)
+    return out
+
+
+@kernel
+def glrt_windows(gyro: FloatArray, accel: FloatArray, config: FloatArray, out: FloatArray) -> None:
+    """T of the windows of ``gyro``, ``accel`` (M, 3) into ``out`` (M - W + 1,).
+
+    ``config`` (:attr:`GlrtConfig.kernel_settings`): window length, gyro bias (3), gyro bias
+    tolerance, gravity, gravity tolerance, gyro and accelerometer variances. Each window is
+    summed on its own, oldest sample first: a window's statistic does not depend on which
+    other samples came in the same call (streaming equals batch, bit for bit).
+    """
+    w = int(config[0])
+    bias = config[1:4]
+    tol_g, gravity, tol_a, var_g, var_a = config[4], config[5], config[6], config[7], config[8]
+    mg = np.empty(3)
+    ma = np.empty(3)
+    for j in range(gyro.shape[0] - w + 1):
+        for c in range(3):
+            sg = gyro[j, c] - bias[c]
+            sa = accel[j, c]
+            for i in range(1, w):
+                sg += gyro[j + i, c] - bias[c]
+                sa += accel[j + i, c]
+            mg[c] = sg / w
+            ma[c] = sa / w
+        norm_g = math.sqrt(mg[0] * mg[0] + mg[1] * mg[1] + mg[2] * mg[2])
+        norm_a = math.sqrt(ma[0] * ma[0] + ma[1] * ma[1] + ma[2] * ma[2])
+        # Spread about the window means, plus the dead-zoned mean terms (module docstring).
+        excess_g = max(norm_g - tol_g, 0.0)
+        excess_a = max(abs(norm_a - gravity) - tol_a, 0.0)
+        dev_g = 0.0
+        dev_a = 0.0
+        for i in range(w):
+            d0 = (gyro[j + i, 0] - bias[0]) - mg[0]
+            d1 = (gyro[j + i, 1] - bias[1]) - mg[1]
+            d2 = (gyro[j + i, 2] - bias[2]) - mg[2]
+            dev_g += d0 * d0 + d1 * d1 + d2 * d2
+            e0 = accel[j + i, 0] - ma[0]
+            e1 = accel[j + i, 1] - ma[1]
+            e2 = accel[j + i, 2] - ma[2]
+            dev_a += e0 * e0 + e1 * e1 + e2 * e2
+        s_gyro = dev_g + w * excess_g * excess_g
+        s_accel = dev_a + w * excess_a * excess_a
+        out[j] = (s_gyro / var_g + s_accel / var_a) / w
 
 
 def _runs(flags: BoolArray) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
@@ -472,22 +478,6 @@ class WindowDecision:
         self._w = config.window
         self._gyro_tail = np.empty((0, 3))
         self._accel_tail = np.empty((0, 3))
-        # update_one's newest window, (W, 3) each, while it holds the tails (see there).
-        self._window_arrays: tuple[FloatArray, FloatArray, FloatArray] | None = None
-        # The compiled statistic when chosen (strapdown.use_compiled), with its settings.
-        self._kernels = filter_kernels.load() if strapdown.compiled_chosen() else None
-        bias = np.broadcast_to(np.asarray(config.gyro_bias_rad_s, dtype=np.float64), (3,))
-        self._kernel_config = np.array(
-            [
-                float(config.window),
-                *bias.tolist(),
-                config.gyro_bias_tolerance_rad_s,
-                config.gravity_m_s2,
-                config.gravity_tolerance_m_s2,
-                config.sigma_gyro_rad_s**2,
-                config.sigma_accel_m_s2**2,
-            ]
-        )
 
     def update(
         self, gyro_rad_s: FloatArray, accel_m_s2: FloatArray
@@ -497,15 +487,10 @@ class WindowDecision:
         k = gyro_rad_s.shape[0]
         if not k:
             return np.empty(0), np.zeros(0, dtype=bool)
-        self._window_arrays = None  # the tails below are new arrays
         w = self._w
         gyro = np.concatenate((self._gyro_tail, gyro_rad_s))
         accel = np.concatenate((self._accel_tail, accel_m_s2))
-        if self._kernels is None:
-            stat = glrt_statistic(gyro, accel, self.config)
-        else:
-            stat = np.empty(max(gyro.shape[0] - w + 1, 0))
-            self._kernels.glrt_windows(gyro, accel, self._kernel_config, stat)
+        stat = glrt_statistic(gyro, accel, self.config)
         self._gyro_tail = gyro[-(w - 1) :].copy()
         self._accel_tail = accel[-(w - 1) :].copy()
         if stat.size == k:
@@ -517,30 +502,6 @@ class WindowDecision:
         with np.errstate(invalid="ignore"):
             window_static = statistic < self.config.threshold
         return statistic, window_static
-
-    def update_one(self, gyro_rad_s: Sequence[float], accel_m_s2: Sequence[float]) -> bool:
-        """:meth:`update` of one sample given as floats: ``T < γ`` of its window (False
-        before the first full window), the same decision.
-
-        Once a window is full and the statistic compiled, the newest window stays in two
-        arrays that the next sample shifts along: five numpy calls a sample where
-        :meth:`update` makes a dozen.
-        """
-        w = self._w
-        if self._kernels is None or self._gyro_tail.shape[0] != w - 1:
-            _, window_static = self.update(np.array([gyro_rad_s]), np.array([accel_m_s2]))
-            return bool(window_static[0])
-        if self._window_arrays is None:
-            gyro, accel = np.empty((w, 3)), np.empty((w, 3))
-            gyro[:-1], accel[:-1] = self._gyro_tail, self._accel_tail
-            self._window_arrays = (gyro, accel, np.empty(1))
-        gyro, accel, stat = self._window_arrays
-        gyro[-1], accel[-1] = gyro_rad_s, accel_m_s2
-        self._kernels.glrt_windows(gyro, accel, self._kernel_config, stat)
-        gyro[:-1], accel[:-1] = gyro[1:], accel[1:]  # numpy copies overlapping rows safely
-        # The tails are the window's first W - 1 rows now (update() copies them).
-        self._gyro_tail, self._accel_tail = gyro[:-1], accel[:-1]
-        return bool(stat[0] < self.config.threshold)
 
 
 class StreamingStaticDetector:

@@ -20,25 +20,22 @@ a FLU body frame, one IMU sample per update:
   at the midpoint; a local ENU position relative to the start is produced from them.
 
 Input is either increments (Δθ rad, Δv m/s, dt s) or rates with stamps, converted to
-increments by the trapezoidal rule between consecutive samples. The per-sample loop is scalar
-Python on floats (no array allocation per sample), so a batch runs at a few µs per sample.
+increments by the trapezoidal rule between consecutive samples. One sample is
+:func:`mechanize`, a compiled kernel on a :data:`STRAPDOWN_STATE` record; the Navigator calls
+it from its own compiled loop, :class:`Strapdown` runs it over batches.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
-import os
-from collections.abc import Callable, MutableSequence, Sequence
 from dataclasses import dataclass, replace
 from math import cos, sin, sqrt
-from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from inalign_core import earth
-from inalign_core.rotation import quat_multiply, rotvec_to_quat
+from inalign_core.jit import kernel
 from inalign_core.types import FloatArray
 
 _A = earth.A
@@ -52,6 +49,19 @@ _G_H2 = 2.0 / earth.A * 2.0 * earth.F
 _G_H3 = 3.0 / earth.A**2
 # Below this squared angle (rad²) the half-angle sine/cosine use their series (error < 1e-22).
 _SMALL_ANGLE2 = 1e-8
+
+STRAPDOWN_STATE = np.dtype(
+    [
+        ("q", np.float64, 4),  # attitude, FLU to ENU, scalar first
+        ("v", np.float64, 3),  # velocity over the Earth, ENU, m/s
+        ("lla", np.float64, 3),  # latitude, longitude (rad), ellipsoidal height (m)
+        ("accel_enu", np.float64, 3),  # last acceleration (midpoint extrapolation), m/s²
+        ("prev_dtheta", np.float64, 3),  # previous increments (coning and sculling), rad
+        ("prev_dv", np.float64, 3),  # m/s
+        ("sf_enu", np.float64, 3),  # mean specific force of the last update, ENU, m/s²
+    ]
+)
+"""The mechanization's state: what one sample needs from the ones before it."""
 
 
 class StrapdownError(ValueError):
@@ -110,21 +120,6 @@ def _vec(a: npt.ArrayLike, n: int, name: str) -> FloatArray:
     if not np.all(np.isfinite(arr)):
         raise StrapdownError(f"{name} must be finite, got {arr}")
     return arr
-
-
-def _floats3(a: npt.ArrayLike, name: str) -> list[float]:
-    """Three finite Python floats from a (3,) array or sequence, cheaply (per-sample path)."""
-    if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.shape == (3,):
-        vals: list[float] = a.tolist()
-    else:
-        arr = np.asarray(a, dtype=np.float64)
-        if arr.shape != (3,):
-            raise StrapdownError(f"{name} must have shape (3,), got {arr.shape}")
-        vals = arr.tolist()
-    x, y, z = vals
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        raise StrapdownError(f"{name} must be finite, got {vals}")
-    return vals
 
 
 def _series(a: npt.ArrayLike, name: str) -> FloatArray:
@@ -215,7 +210,7 @@ class Strapdown:
         hold_height: bool = False,
     ) -> None:
         self.hold_height = bool(hold_height)
-        self._s: list[float] = [0.0] * 22
+        self._sd = np.zeros(1, dtype=STRAPDOWN_STATE)
         self.set_state(q_enu_flu, v_enu, lat_rad, lon_rad, h_m)
         self.stamp_s = float(stamp_s)
         self.lla0: FloatArray = (
@@ -223,7 +218,7 @@ class Strapdown:
             if lla0 is None
             else _vec(lla0, 3, "lla0")
         )
-        self._last_rates: tuple[float, list[float], list[float]] | None = None
+        self._last_rates: tuple[float, FloatArray, FloatArray] | None = None
 
     @classmethod
     def from_state(
@@ -265,77 +260,47 @@ class Strapdown:
         pos = _vec([lat_rad, lon_rad, h_m], 3, "lat_rad, lon_rad, h_m")
         if abs(pos[0]) >= 0.5 * math.pi:
             raise StrapdownError(f"lat_rad must be inside (-pi/2, pi/2), got {pos[0]}")
-        s = self._s
-        s[0:4] = (q / norm).tolist()
-        s[4:7] = v.tolist()
-        s[7:10] = pos.tolist()
-        # s[10:13]: last acceleration (midpoint extrapolation), s[13:19]: previous increments,
-        # s[19:22]: last mean specific force in ENU.
-
-    def set_filter_state(
-        self, q_enu_flu: FloatArray, v_enu: FloatArray, lat_rad: float, lon_rad: float, h_m: float
-    ) -> None:
-        """:meth:`set_state` without the input checks, for a corrected state from the filter.
-
-        ``q_enu_flu`` (4,) and ``v_enu`` (3,) are float64 arrays; the attitude is normalised
-        as in :meth:`set_state`.
-        """
-        s = self._s
-        w, x, y, z = q_enu_flu.tolist()
-        norm = sqrt(w * w + x * x + y * y + z * z)
-        s[0:4] = [w / norm, x / norm, y / norm, z / norm]
-        s[4:7] = v_enu.tolist()
-        s[7] = float(lat_rad)
-        s[8] = float(lon_rad)
-        s[9] = float(h_m)
-
-    def state_row(self) -> list[float]:
-        """``q(4), v_enu(3), lat, lon, h`` as 10 floats (a new list)."""
-        return self._s[0:10]
-
-    def mechanization_state(self) -> list[float]:
-        """The 22 floats :func:`mechanize` works on (a new list), for a compiled caller."""
-        return self._s[:]
-
-    def set_mechanization_state(self, values: list[float]) -> None:
-        """Take back the 22 floats of :meth:`mechanization_state` after a compiled run."""
-        self._s[:] = values
+        sd = self._sd[0]
+        sd["q"] = q / norm
+        sd["v"] = v
+        sd["lla"] = pos
 
     @property
     def state(self) -> NavState:
         """Current state as a :class:`NavState` (copies)."""
-        s = self._s
-        return NavState(np.array(s[0:4]), np.array(s[4:7]), s[7], s[8], s[9])
+        sd = self._sd[0]
+        lat, lon, h = (float(x) for x in sd["lla"])
+        return NavState(sd["q"].copy(), sd["v"].copy(), lat, lon, h)
 
     @property
     def q_enu_flu(self) -> FloatArray:
         """Attitude, shape (4,)."""
-        return np.array(self._s[0:4])
+        return np.array(self._sd[0]["q"])
 
     @property
     def v_enu(self) -> FloatArray:
         """Velocity in ENU, shape (3,), m/s."""
-        return np.array(self._s[4:7])
+        return np.array(self._sd[0]["v"])
 
     @property
     def lat_rad(self) -> float:
         """Geodetic latitude, rad."""
-        return self._s[7]
+        return float(self._sd[0]["lla"][0])
 
     @property
     def lon_rad(self) -> float:
         """Longitude, rad."""
-        return self._s[8]
+        return float(self._sd[0]["lla"][1])
 
     @property
     def h_m(self) -> float:
         """Ellipsoidal height, m."""
-        return self._s[9]
+        return float(self._sd[0]["lla"][2])
 
     @property
     def lla(self) -> FloatArray:
         """``[lat_rad, lon_rad, h_m]``, shape (3,)."""
-        return np.array(self._s[7:10])
+        return np.array(self._sd[0]["lla"])
 
     @property
     def enu_m(self) -> FloatArray:
@@ -345,7 +310,7 @@ class Strapdown:
     @property
     def specific_force_enu(self) -> FloatArray:
         """Mean specific force over the last update resolved in ENU, shape (3,), m/s²."""
-        return np.array(self._s[19:22])
+        return np.array(self._sd[0]["sf_enu"])
 
     def apply_correction(
         self, dpos_enu_m: npt.ArrayLike, dv_enu_m_s: npt.ArrayLike, phi_rad: npt.ArrayLike
@@ -362,18 +327,18 @@ class Strapdown:
         dv_enu_m_s : array_like, shape (3,), velocity error, m/s
         phi_rad : array_like, shape (3,), attitude error, rad
         """
+        from inalign_core.ekf import correct_attitude
+
         dpos = _vec(dpos_enu_m, 3, "dpos_enu_m")
         dv = _vec(dv_enu_m_s, 3, "dv_enu_m_s")
         phi = _vec(phi_rad, 3, "phi_rad")
-        s = self._s
-        lat, h = s[7], s[9]
+        lat, lon, h = self.lat_rad, self.lon_rad, self.h_m
         rm, rn = (float(r) for r in earth.radii(lat))
-        q = quat_multiply(rotvec_to_quat(phi), np.array(s[0:4]))
         self.set_state(
-            q,
-            np.array(s[4:7]) - dv,
+            correct_attitude(self.q_enu_flu, phi),
+            self.v_enu - dv,
             lat - float(dpos[1]) / (rm + h),
-            s[8] - float(dpos[0]) / ((rn + h) * math.cos(lat)),
+            lon - float(dpos[0]) / ((rn + h) * math.cos(lat)),
             h - float(dpos[2]),
         )
 
@@ -383,7 +348,7 @@ class Strapdown:
         The next update then runs without coning/sculling memory, and :meth:`update_rates`
         treats its next sample as the first.
         """
-        self._s[10:22] = [0.0] * 12
+        forget_history(self._sd[0])
         self._last_rates = None
 
     # --- updates -------------------------------------------------------------------------
@@ -400,9 +365,9 @@ class Strapdown:
         dt = float(dt_s)
         if not (math.isfinite(dt) and dt > 0.0):
             raise StrapdownError(f"dt_s must be finite and > 0, got {dt_s!r}")
-        dth = _floats3(dtheta_rad, "dtheta_rad")
-        dv = _floats3(dv_m_s, "dv_m_s")
-        _integrate(self._s, [*dth, *dv, dt], None, self.hold_height)
+        dth = _vec(dtheta_rad, 3, "dtheta_rad")
+        dv = _vec(dv_m_s, 3, "dv_m_s")
+        self._run(np.concatenate([dth, dv, [dt]])[None, :])
         self.stamp_s += dt
 
     def update_rates(
@@ -419,52 +384,22 @@ class Strapdown:
             If the stamp does not increase, or a value is not finite.
         """
         t = float(stamp_s)
-        w = _floats3(gyro_rad_s, "gyro_rad_s")
-        f = _floats3(accel_m_s2, "accel_m_s2")
+        w = _vec(gyro_rad_s, 3, "gyro_rad_s")
+        f = _vec(accel_m_s2, 3, "accel_m_s2")
         if not math.isfinite(t):
             raise StrapdownError(f"stamp_s must be finite, got {stamp_s!r}")
         last = self._last_rates
+        if last is not None and not t > last[0]:
+            raise StrapdownError(f"stamp_s must increase: {t!r} after {last[0]!r}")
         self._last_rates = (t, w, f)
         if last is None:
             self.stamp_s = t
             return
         t0, w0, f0 = last
         dt = t - t0
-        if dt <= 0.0:
-            self._last_rates = last
-            raise StrapdownError(f"stamp_s must increase: {t!r} after {t0!r}")
         h = 0.5 * dt
-        row = [(w0[i] + w[i]) * h for i in range(3)] + [(f0[i] + f[i]) * h for i in range(3)]
-        row.append(dt)
-        _integrate(self._s, row, None, self.hold_height)
+        self._run(np.concatenate([(w0 + w) * h, (f0 + f) * h, [dt]])[None, :])
         self.stamp_s = t
-
-    def integrate_raw(
-        self,
-        flat: list[float],
-        corrections: list[float],
-        sums: list[float],
-        record: list[float] | None = None,
-    ) -> None:
-        """Advance through raw increments, removing bias and scale factor on the way.
-
-        The per-sample path of the Navigator: no checks and no arrays. :attr:`stamp_s` is
-        left to the caller.
-
-        Parameters
-        ----------
-        flat : ``Δθx, Δθy, Δθz, Δvx, Δvy, Δvz, dt`` of each increment in turn (raw
-            readings integrated over dt), rad, m/s, s
-        corrections : gyro bias (3, rad/s), accelerometer bias (3, m/s²), 1 + gyro scale
-            factor (3), 1 + accelerometer scale factor (3); the integrated increment is
-            ``(Δθ - b_g dt) / (1 + s_g)`` and the same for Δv
-        sums : 9 floats accumulated in place: ENU specific force times dt (3), raw Δθ (3),
-            raw Δv (3)
-        record : when given, ``q(4), v_enu(3), lat, lon, h`` after each increment are
-            appended to it
-        """
-        if flat:
-            _integrate(self._s, flat, record, self.hold_height, corrections, sums)
 
     def integrate(
         self,
@@ -493,10 +428,8 @@ class Strapdown:
             )
         dt = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), (dth.shape[0],))
         _check_dt(dt, "dt_s")
-        s = self._s
-        rec: list[float] = s[0:10]
-        _integrate(s, np.column_stack([dth, dv, dt]).ravel().tolist(), rec, self.hold_height)
-        out = np.fromiter(rec, dtype=np.float64, count=len(rec)).reshape(-1, 10)
+        first = np.concatenate([self.q_enu_flu, self.v_enu, self.lla])
+        out = np.vstack([first, self._run(np.column_stack([dth, dv, dt]))])
         stamps = self.stamp_s + np.concatenate([[0.0], np.cumsum(dt)])
         self.stamp_s = float(stamps[-1])
         return Trajectory(
@@ -526,8 +459,16 @@ class Strapdown:
         self.stamp_s = float(stamps[-1])
         w = _series(gyro_rad_s, "gyro_rad_s")
         f = _series(accel_m_s2, "accel_m_s2")
-        self._last_rates = (self.stamp_s, w[-1].tolist(), f[-1].tolist())
+        self._last_rates = (self.stamp_s, w[-1].copy(), f[-1].copy())
         return replace(traj, stamp_s=stamps)
+
+    def _run(self, increments: FloatArray) -> FloatArray:
+        """:func:`integrate_increments_kernel` over (N, 7) increments; the (N, 10) states."""
+        out = np.empty((increments.shape[0], 10))
+        integrate_increments_kernel(
+            self._sd, np.ascontiguousarray(increments), out, self.hold_height
+        )
+        return out
 
 
 def integrate_increments(
@@ -588,84 +529,45 @@ def integrate_rates(
     return sd.integrate_rates(stamp_s, gyro_rad_s, accel_m_s2)
 
 
-def _integrate(
-    s: list[float],
-    flat: list[float],
-    rec: list[float] | None,
-    hold_height: bool,
-    corr: list[float] | None = None,
-    sums: list[float] | None = None,
+@kernel
+def forget_history(sd: np.void) -> None:
+    """Zero the coning/sculling memory, the last acceleration and specific force of ``sd``."""
+    for i in range(3):
+        sd["accel_enu"][i] = 0.0
+        sd["prev_dtheta"][i] = 0.0
+        sd["prev_dv"][i] = 0.0
+        sd["sf_enu"][i] = 0.0
+
+
+@kernel
+def integrate_increments_kernel(
+    sd_arr: npt.NDArray[np.void], inc: FloatArray, out: FloatArray, hold_height: bool
 ) -> None:
-    """Run the mechanization over a flat list of increments; ``rec`` is extended, if given.
-
-    ``corr`` None: the increments are used as they are (no bias, unit scale factors). The
-    compiled kernel runs when numba is there (:func:`compiled_kernel`), else
-    :func:`mechanize`.
-    """
-    n = len(flat) // 7
-    corr = _NO_CORRECTION if corr is None else corr
-    if sums is None:
-        sums = [0.0] * 9
-    compiled = _KERNEL.pick(n) if n else None
-    if compiled is not None:
-        state = np.array(s, dtype=np.float64)
-        acc = np.array(sums, dtype=np.float64)
-        out = np.empty(10 * n)
-        compiled(
-            state,
-            np.array(flat, dtype=np.float64),
-            0,
-            n,
-            out,
-            0,
-            hold_height,
-            np.array(corr, dtype=np.float64),
-            acc,
-        )
-        s[:] = state.tolist()
-        sums[:] = acc.tolist()
-        if rec is not None:
-            rec.extend(out.tolist())
-        return
-    out_list = [0.0] * (10 * n)
-    mechanize(s, flat, 0, n, out_list, 0, hold_height, corr, sums)
-    if rec is not None:
-        rec.extend(out_list)
+    """:func:`mechanize` over the increments ``inc`` (N, 7: Δθ, Δv, dt); ``out`` (N, 10) gets
+    q, v, lat, lon, h after each."""
+    sd = sd_arr[0]
+    for k in range(inc.shape[0]):
+        mechanize(sd, inc[k, 0:3], inc[k, 3:6], inc[k, 6], hold_height)
+        for i in range(4):
+            out[k, i] = sd["q"][i]
+        for i in range(3):
+            out[k, 4 + i] = sd["v"][i]
+            out[k, 7 + i] = sd["lla"][i]
 
 
-_NO_CORRECTION = [0.0] * 6 + [1.0] * 6
-
-
+@kernel
 def mechanize(
-    s: MutableSequence[float],
-    inc: Sequence[float],
-    first: int,
-    last: int,
-    rec: MutableSequence[float],
-    rec_first: int,
-    hold_height: bool,
-    corr: Sequence[float],
-    sums: MutableSequence[float],
+    sd: np.void, dtheta: FloatArray, dv: FloatArray, dt: float, hold_height: bool
 ) -> None:
-    """The mechanization loop on scalars; updates the state ``s`` in place.
-
-    Written in the subset of Python that numba compiles (indexing, arithmetic, ``math``),
-    so that one source serves both the plain-Python path (lists) and the optional compiled
-    one (float64 arrays, :func:`compiled_kernel`); the two give the same numbers.
+    """One update of the strapdown state ``sd`` (a :data:`STRAPDOWN_STATE` record), in place.
 
     Parameters
     ----------
-    s : 22 floats, ``q(4), v_enu(3), lat, lon, h, last acceleration(3), previous Δθ(3),
-        previous Δv(3), last mean specific force ENU(3)``, updated in place
-    inc : increments, 7 per sample: raw ``Δθx, Δθy, Δθz`` (rad), ``Δvx, Δvy, Δvz`` (m/s), dt
-        (s); samples ``first ... last - 1`` are integrated
-    rec : output, 10 per sample: ``q(4), v_enu(3), lat, lon, h`` after each increment,
-        written from sample ``rec_first`` on
+    sd : the state; ``sf_enu`` gets the mean specific force of this update
+    dtheta : (3,) angle increment over the interval, corrected for bias and scale, rad
+    dv : (3,) velocity (specific-force) increment, corrected, m/s
+    dt : the interval, s (> 0)
     hold_height : keep the height and zero the vertical velocity
-    corr : gyro bias (3), accel bias (3), 1 + gyro scale (3), 1 + accel scale (3): the
-        increment integrated is ``(Δθ - b_g dt) / (1 + s_g)`` (and the same for Δv)
-    sums : 9 floats accumulated in place: mean ENU specific force times dt (3), raw Δθ (3),
-        raw Δv (3) (what the Navigator's covariance step needs)
     """
     a_ = _A
     e2 = _E2
@@ -676,373 +578,168 @@ def mechanize(
     gh2 = _G_H2
     gh3 = _G_H3
     small2 = _SMALL_ANGLE2
-    q0 = s[0]
-    q1 = s[1]
-    q2 = s[2]
-    q3 = s[3]
-    ve = s[4]
-    vn = s[5]
-    vu = s[6]
-    lat = s[7]
-    lon = s[8]
-    h = s[9]
-    ae = s[10]
-    an = s[11]
-    au = s[12]
-    px = s[13]
-    py = s[14]
-    pz = s[15]
-    ux = s[16]
-    uy = s[17]
-    uz = s[18]
-    fe = 0.0
-    fn = 0.0
-    fu = 0.0
-    bgx = corr[0]
-    bgy = corr[1]
-    bgz = corr[2]
-    bax = corr[3]
-    bay = corr[4]
-    baz = corr[5]
-    kgx = corr[6]
-    kgy = corr[7]
-    kgz = corr[8]
-    kax = corr[9]
-    kay = corr[10]
-    kaz = corr[11]
-    s_fe = sums[0]
-    s_fn = sums[1]
-    s_fu = sums[2]
-    s_wx = sums[3]
-    s_wy = sums[4]
-    s_wz = sums[5]
-    s_fx = sums[6]
-    s_fy = sums[7]
-    s_fz = sums[8]
-    # Radii for the half-step extrapolation of latitude (refreshed at each midpoint).
+    q = sd["q"]
+    vel = sd["v"]
+    lla = sd["lla"]
+    q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
+    ve, vn, vu = vel[0], vel[1], vel[2]
+    lat, lon, h = lla[0], lla[1], lla[2]
+    acc = sd["accel_enu"]
+    ae, an, au = acc[0], acc[1], acc[2]
+    prev_th = sd["prev_dtheta"]
+    px, py, pz = prev_th[0], prev_th[1], prev_th[2]
+    prev_v = sd["prev_dv"]
+    ux, uy, uz = prev_v[0], prev_v[1], prev_v[2]
+    wx, wy, wz = dtheta[0], dtheta[1], dtheta[2]
+    fx, fy, fz = dv[0], dv[1], dv[2]
+    c12 = 1.0 / 12.0
+    c6 = 1.0 / 6.0
+    half = 0.5 * dt
+    # Midpoint position and velocity, extrapolated with the last acceleration (PSINS).
     sl = sin(lat)
     w2 = 1.0 - e2 * sl * sl
     rm = a_ * (1.0 - e2) / (w2 * sqrt(w2))
-    c12 = 1.0 / 12.0
-    c6 = 1.0 / 6.0
-    r = 10 * rec_first
-    for i in range(first, last):
-        j = 7 * i
-        wx = inc[j]
-        wy = inc[j + 1]
-        wz = inc[j + 2]
-        fx = inc[j + 3]
-        fy = inc[j + 4]
-        fz = inc[j + 5]
-        dt = inc[j + 6]
-        s_wx += wx
-        s_wy += wy
-        s_wz += wz
-        s_fx += fx
-        s_fy += fy
-        s_fz += fz
-        wx = (wx - bgx * dt) / kgx
-        wy = (wy - bgy * dt) / kgy
-        wz = (wz - bgz * dt) / kgz
-        fx = (fx - bax * dt) / kax
-        fy = (fy - bay * dt) / kay
-        fz = (fz - baz * dt) / kaz
-        half = 0.5 * dt
-        # Midpoint position and velocity, extrapolated with the last acceleration (PSINS).
-        vem = ve + ae * half
-        vnm = vn + an * half
-        vum = vu + au * half
-        hm = h + vum * half
-        latm = lat + vnm * half / (rm + h)
-        sl = sin(latm)
-        cl = cos(latm)
-        s2 = sl * sl
-        w2 = 1.0 - e2 * s2
-        isw = 1.0 / sqrt(w2)
-        rn = a_ * isw
-        rm = rn * (1.0 - e2) / w2
-        rmh = rm + hm
-        rnh = rn + hm
-        # ω_ie and ω_en in ENU at the midpoint.
-        wie_n = om * cl
-        wie_u = om * sl
-        wen_e = -vnm / rmh
-        wen_n = vem / rnh
-        wen_u = wen_n * sl / cl
-        g = ge * (1.0 + kk * s2) * isw * (1.0 - (gh1 - gh2 * s2) * hm + gh3 * hm * hm)
+    vem = ve + ae * half
+    vnm = vn + an * half
+    vum = vu + au * half
+    hm = h + vum * half
+    latm = lat + vnm * half / (rm + h)
+    sl = sin(latm)
+    cl = cos(latm)
+    s2 = sl * sl
+    w2 = 1.0 - e2 * s2
+    isw = 1.0 / sqrt(w2)
+    rn = a_ * isw
+    rm = rn * (1.0 - e2) / w2
+    rmh = rm + hm
+    rnh = rn + hm
+    # ω_ie and ω_en in ENU at the midpoint.
+    wie_n = om * cl
+    wie_u = om * sl
+    wen_e = -vnm / rmh
+    wen_n = vem / rnh
+    wen_u = wen_n * sl / cl
+    g = ge * (1.0 + kk * s2) * isw * (1.0 - (gh1 - gh2 * s2) * hm + gh3 * hm * hm)
 
-        # Body rotation vector with the coning correction.
-        ax = wx + (py * wz - pz * wy) * c12
-        ay = wy + (pz * wx - px * wz) * c12
-        az = wz + (px * wy - py * wx) * c12
-        # Half-step quaternion b = exp(α/2) = [cos(|α|/4), sin(|α|/4)/|α| α].
-        t2 = ax * ax + ay * ay + az * az
-        if t2 < small2:
-            u2 = 0.25 * t2
-            bw = 1.0 - u2 / 8.0 + u2 * u2 / 384.0
-            bk = 0.5 * (0.5 - u2 / 48.0 + u2 * u2 / 3840.0)
-        else:
-            t = sqrt(t2)
-            bw = cos(0.25 * t)
-            bk = sin(0.25 * t) / t
-        bx = bk * ax
-        by = bk * ay
-        bz = bk * az
-        # Half-step navigation-frame rotation n = exp(-ω_in dt / 2).
-        ze = wen_e * dt
-        zn = (wie_n + wen_n) * dt
-        zu = (wie_u + wen_u) * dt
-        t2 = ze * ze + zn * zn + zu * zu
-        if t2 < small2:
-            u2 = 0.25 * t2
-            nw = 1.0 - u2 / 8.0 + u2 * u2 / 384.0
-            nk = -0.5 * (0.5 - u2 / 48.0 + u2 * u2 / 3840.0)
-        else:
-            t = sqrt(t2)
-            nw = cos(0.25 * t)
-            nk = -sin(0.25 * t) / t
-        nx = nk * ze
-        ny = nk * zn
-        nz = nk * zu
-        # Mid-interval attitude m = n ⊗ q ⊗ b, then the new attitude n ⊗ m ⊗ b.
-        r0 = q0 * bw - q1 * bx - q2 * by - q3 * bz
-        r1 = q0 * bx + q1 * bw + q2 * bz - q3 * by
-        r2 = q0 * by - q1 * bz + q2 * bw + q3 * bx
-        r3 = q0 * bz + q1 * by - q2 * bx + q3 * bw
-        m0 = nw * r0 - nx * r1 - ny * r2 - nz * r3
-        m1 = nw * r1 + nx * r0 + ny * r3 - nz * r2
-        m2 = nw * r2 - nx * r3 + ny * r0 + nz * r1
-        m3 = nw * r3 + nx * r2 - ny * r1 + nz * r0
-        r0 = m0 * bw - m1 * bx - m2 * by - m3 * bz
-        r1 = m0 * bx + m1 * bw + m2 * bz - m3 * by
-        r2 = m0 * by - m1 * bz + m2 * bw + m3 * bx
-        r3 = m0 * bz + m1 * by - m2 * bx + m3 * bw
-        n0 = nw * r0 - nx * r1 - ny * r2 - nz * r3
-        n1 = nw * r1 + nx * r0 + ny * r3 - nz * r2
-        n2 = nw * r2 - nx * r3 + ny * r0 + nz * r1
-        n3 = nw * r3 + nx * r2 - ny * r1 + nz * r0
-        inv = 1.0 / sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
-        n0 *= inv
-        n1 *= inv
-        n2 *= inv
-        n3 *= inv
+    # Body rotation vector with the coning correction.
+    ax = wx + (py * wz - pz * wy) * c12
+    ay = wy + (pz * wx - px * wz) * c12
+    az = wz + (px * wy - py * wx) * c12
+    # Half-step quaternion b = exp(α/2) = [cos(|α|/4), sin(|α|/4)/|α| α].
+    t2 = ax * ax + ay * ay + az * az
+    if t2 < small2:
+        u2 = 0.25 * t2
+        bw = 1.0 - u2 / 8.0 + u2 * u2 / 384.0
+        bk = 0.5 * (0.5 - u2 / 48.0 + u2 * u2 / 3840.0)
+    else:
+        t = sqrt(t2)
+        bw = cos(0.25 * t)
+        bk = sin(0.25 * t) / t
+    bx = bk * ax
+    by = bk * ay
+    bz = bk * az
+    # Half-step navigation-frame rotation n = exp(-ω_in dt / 2).
+    ze = wen_e * dt
+    zn = (wie_n + wen_n) * dt
+    zu = (wie_u + wen_u) * dt
+    t2 = ze * ze + zn * zn + zu * zu
+    if t2 < small2:
+        u2 = 0.25 * t2
+        nw = 1.0 - u2 / 8.0 + u2 * u2 / 384.0
+        nk = -0.5 * (0.5 - u2 / 48.0 + u2 * u2 / 3840.0)
+    else:
+        t = sqrt(t2)
+        nw = cos(0.25 * t)
+        nk = -sin(0.25 * t) / t
+    nx = nk * ze
+    ny = nk * zn
+    nz = nk * zu
+    # Mid-interval attitude m = n ⊗ q ⊗ b, then the new attitude n ⊗ m ⊗ b.
+    r0 = q0 * bw - q1 * bx - q2 * by - q3 * bz
+    r1 = q0 * bx + q1 * bw + q2 * bz - q3 * by
+    r2 = q0 * by - q1 * bz + q2 * bw + q3 * bx
+    r3 = q0 * bz + q1 * by - q2 * bx + q3 * bw
+    m0 = nw * r0 - nx * r1 - ny * r2 - nz * r3
+    m1 = nw * r1 + nx * r0 + ny * r3 - nz * r2
+    m2 = nw * r2 - nx * r3 + ny * r0 + nz * r1
+    m3 = nw * r3 + nx * r2 - ny * r1 + nz * r0
+    r0 = m0 * bw - m1 * bx - m2 * by - m3 * bz
+    r1 = m0 * bx + m1 * bw + m2 * bz - m3 * by
+    r2 = m0 * by - m1 * bz + m2 * bw + m3 * bx
+    r3 = m0 * bz + m1 * by - m2 * bx + m3 * bw
+    n0 = nw * r0 - nx * r1 - ny * r2 - nz * r3
+    n1 = nw * r1 + nx * r0 + ny * r3 - nz * r2
+    n2 = nw * r2 - nx * r3 + ny * r0 + nz * r1
+    n3 = nw * r3 + nx * r2 - ny * r1 + nz * r0
+    inv = 1.0 / sqrt(n0 * n0 + n1 * n1 + n2 * n2 + n3 * n3)
+    n0 *= inv
+    n1 *= inv
+    n2 *= inv
+    n3 *= inv
 
-        # Specific-force increment in the body frame with the sculling correction.
-        dx = fx + ((py * fz - pz * fy) + (uy * wz - uz * wy)) * c12
-        dy = fy + ((pz * fx - px * fz) + (uz * wx - ux * wz)) * c12
-        dz = fz + ((px * fy - py * fx) + (ux * wy - uy * wx)) * c12
-        # Resolve with Simpson's mean of the old, mid and new attitude matrices
-        # (v' = v + 2w(u×v) + 2u×(u×v) for each).
-        tx = 2.0 * (q2 * dz - q3 * dy)
-        ty = 2.0 * (q3 * dx - q1 * dz)
-        tz = 2.0 * (q1 * dy - q2 * dx)
-        de = q0 * tx + (q2 * tz - q3 * ty)
-        dn = q0 * ty + (q3 * tx - q1 * tz)
-        du = q0 * tz + (q1 * ty - q2 * tx)
-        tx = 2.0 * (m2 * dz - m3 * dy)
-        ty = 2.0 * (m3 * dx - m1 * dz)
-        tz = 2.0 * (m1 * dy - m2 * dx)
-        de += 4.0 * (m0 * tx + (m2 * tz - m3 * ty))
-        dn += 4.0 * (m0 * ty + (m3 * tx - m1 * tz))
-        du += 4.0 * (m0 * tz + (m1 * ty - m2 * tx))
-        tx = 2.0 * (n2 * dz - n3 * dy)
-        ty = 2.0 * (n3 * dx - n1 * dz)
-        tz = 2.0 * (n1 * dy - n2 * dx)
-        de = dx + (de + n0 * tx + (n2 * tz - n3 * ty)) * c6
-        dn = dy + (dn + n0 * ty + (n3 * tx - n1 * tz)) * c6
-        du = dz + (du + n0 * tz + (n1 * ty - n2 * tx)) * c6
+    # Specific-force increment in the body frame with the sculling correction.
+    dx = fx + ((py * fz - pz * fy) + (uy * wz - uz * wy)) * c12
+    dy = fy + ((pz * fx - px * fz) + (uz * wx - ux * wz)) * c12
+    dz = fz + ((px * fy - py * fx) + (ux * wy - uy * wx)) * c12
+    # Resolve with Simpson's mean of the old, mid and new attitude matrices
+    # (v' = v + 2w(u×v) + 2u×(u×v) for each).
+    tx = 2.0 * (q2 * dz - q3 * dy)
+    ty = 2.0 * (q3 * dx - q1 * dz)
+    tz = 2.0 * (q1 * dy - q2 * dx)
+    de = q0 * tx + (q2 * tz - q3 * ty)
+    dn = q0 * ty + (q3 * tx - q1 * tz)
+    du = q0 * tz + (q1 * ty - q2 * tx)
+    tx = 2.0 * (m2 * dz - m3 * dy)
+    ty = 2.0 * (m3 * dx - m1 * dz)
+    tz = 2.0 * (m1 * dy - m2 * dx)
+    de += 4.0 * (m0 * tx + (m2 * tz - m3 * ty))
+    dn += 4.0 * (m0 * ty + (m3 * tx - m1 * tz))
+    du += 4.0 * (m0 * tz + (m1 * ty - m2 * tx))
+    tx = 2.0 * (n2 * dz - n3 * dy)
+    ty = 2.0 * (n3 * dx - n1 * dz)
+    tz = 2.0 * (n1 * dy - n2 * dx)
+    de = dx + (de + n0 * tx + (n2 * tz - n3 * ty)) * c6
+    dn = dy + (dn + n0 * ty + (n3 * tx - n1 * tz)) * c6
+    du = dz + (du + n0 * tz + (n1 * ty - n2 * tx)) * c6
 
-        # Coriolis and transport: (2 ω_ie + ω_en) × v at the midpoint.
-        ce = wen_e
-        cn = 2.0 * wie_n + wen_n
-        cu = 2.0 * wie_u + wen_u
-        idt = 1.0 / dt
-        fe = de * idt
-        fn = dn * idt
-        fu = du * idt
-        s_fe += fe * dt
-        s_fn += fn * dt
-        s_fu += fu * dt
-        ae = fe - (cn * vum - cu * vnm)
-        an = fn - (cu * vem - ce * vum)
-        au = fu - (ce * vnm - cn * vem) - g
-        ve1 = ve + ae * dt
-        vn1 = vn + an * dt
-        if hold_height:
-            au = 0.0
-        vu1 = vu + au * dt if not hold_height else 0.0
+    # Coriolis and transport: (2 ω_ie + ω_en) × v at the midpoint.
+    ce = wen_e
+    cn = 2.0 * wie_n + wen_n
+    cu = 2.0 * wie_u + wen_u
+    idt = 1.0 / dt
+    fe = de * idt
+    fn = dn * idt
+    fu = du * idt
+    ae = fe - (cn * vum - cu * vnm)
+    an = fn - (cu * vem - ce * vum)
+    au = fu - (ce * vnm - cn * vem) - g
+    ve1 = ve + ae * dt
+    vn1 = vn + an * dt
+    if hold_height:
+        au = 0.0
+    vu1 = vu + au * dt if not hold_height else 0.0
 
-        lat += 0.5 * (vn + vn1) * dt / rmh
-        lon += 0.5 * (ve + ve1) * dt / (rnh * cl)
-        if not hold_height:
-            h += 0.5 * (vu + vu1) * dt
-        ve = ve1
-        vn = vn1
-        vu = vu1
-        q0 = n0
-        q1 = n1
-        q2 = n2
-        q3 = n3
-        px = wx
-        py = wy
-        pz = wz
-        ux = fx
-        uy = fy
-        uz = fz
-        rec[r] = q0
-        rec[r + 1] = q1
-        rec[r + 2] = q2
-        rec[r + 3] = q3
-        rec[r + 4] = ve
-        rec[r + 5] = vn
-        rec[r + 6] = vu
-        rec[r + 7] = lat
-        rec[r + 8] = lon
-        rec[r + 9] = h
-        r += 10
-    s[0] = q0
-    s[1] = q1
-    s[2] = q2
-    s[3] = q3
-    s[4] = ve
-    s[5] = vn
-    s[6] = vu
-    s[7] = lat
-    s[8] = lon
-    s[9] = h
-    s[10] = ae
-    s[11] = an
-    s[12] = au
-    s[13] = px
-    s[14] = py
-    s[15] = pz
-    s[16] = ux
-    s[17] = uy
-    s[18] = uz
-    s[19] = fe
-    s[20] = fn
-    s[21] = fu
-    sums[0] = s_fe
-    sums[1] = s_fn
-    sums[2] = s_fu
-    sums[3] = s_wx
-    sums[4] = s_wy
-    sums[5] = s_wz
-    sums[6] = s_fx
-    sums[7] = s_fy
-    sums[8] = s_fz
-
-
-# Samples integrated by the plain-Python loop before the compiled kernel is loaded: numba's
-# import and cache load take about a second, which pays off only on long runs.
-_COMPILE_AFTER = 50_000
-
-
-def numba_module() -> Any:
-    """numba, or None when it is not installed or ``INALIGN_NO_NUMBA=1`` is set.
-
-    Optional: inalign_core needs only numpy and scipy.
-    """
-    if os.environ.get("INALIGN_NO_NUMBA", "") not in ("", "0"):
-        return None
-    try:
-        return importlib.import_module("numba")
-    except ImportError:
-        return None
-
-
-def jit(numba: Any, func: Callable[..., Any]) -> Any:
-    """``func`` compiled by numba, cached on disk where a writable cache location exists."""
-    try:
-        return numba.njit(cache=True, nogil=True)(func)
-    except RuntimeError:  # no writable cache location: compile every time
-        return numba.njit(nogil=True)(func)
-
-
-class _Kernel:
-    """Which mechanization loop runs: plain Python, or numba's compilation of the same code."""
-
-    def __init__(self) -> None:
-        self.compiled: Callable[..., None] | None = None
-        self.loaded = False
-        self.mode: str = "auto"  # "auto", "python" or "compiled"
-        self.python_samples = 0
-
-    def load(self) -> Callable[..., None] | None:
-        """The compiled kernel (built ahead of time, or numba's: compiled or taken from its
-        cache now), or None."""
-        if not self.loaded:
-            self.loaded = True
-            from inalign_core import aot
-
-            built = aot.checked("mechanize", jit_mechanize)
-            if built is not None:
-                self.compiled = built
-            elif numba_module() is not None:
-                self.compiled = jit_mechanize()
-        return self.compiled
-
-    def pick(self, n: int) -> Callable[..., None] | None:
-        """The compiled kernel for a run of n samples, or None for the plain-Python one."""
-        if self.mode == "python":
-            return None
-        if self.mode == "compiled" or self.loaded:
-            return self.load()
-        self.python_samples += n
-        return self.load() if self.python_samples >= _COMPILE_AFTER else None
-
-
-_KERNEL = _Kernel()
-_JIT_MECHANIZE: list[Any] = []
-
-
-def jit_mechanize() -> Any:
-    """numba's JIT of :func:`mechanize` (one dispatcher per process); RuntimeError without
-    numba."""
-    if not _JIT_MECHANIZE:
-        numba = numba_module()
-        if numba is None:
-            raise RuntimeError("numba is not installed (or INALIGN_NO_NUMBA is set)")
-        _JIT_MECHANIZE.append(jit(numba, mechanize))
-    return _JIT_MECHANIZE[0]
-
-
-def compiled_kernel() -> Callable[..., None] | None:
-    """:func:`mechanize` compiled by numba (float64 arrays for the lists), or None.
-
-    numba is optional; without it (or with ``INALIGN_NO_NUMBA=1`` in the environment) the
-    plain-Python loop runs. Both give the same numbers (the tests compare them bit for
-    bit), so which one runs is a matter of speed only: by default the compiled kernel is
-    loaded once the process has integrated a few tens of thousands of samples.
-    """
-    return _KERNEL.load()
-
-
-def loop_mode() -> str:
-    """The mode last given to :func:`use_compiled` ("auto" at start)."""
-    return _KERNEL.mode
-
-
-def compiled_chosen() -> bool:
-    """Whether "compiled" was chosen (:func:`use_compiled`): the Navigators made from now on
-    also run their filter epochs and outputs compiled (:mod:`inalign_core.filter_kernels`)."""
-    return _KERNEL.mode == "compiled"
-
-
-def compiled_pays_off(samples: int) -> bool:
-    """Whether a run of this many samples is long enough for numba's start-up cost (any
-    run is, with the kernels built ahead of time: they load in a millisecond)."""
-    from inalign_core import aot
-
-    return samples >= _COMPILE_AFTER or aot.load() is not None
-
-
-def use_compiled(mode: str) -> bool:
-    """Choose the mechanization loop: "auto" (default), "python" or "compiled".
-
-    Returns whether the compiled kernel runs now ("compiled" without numba: False).
-    """
-    if mode not in ("auto", "python", "compiled"):
-        raise ValueError(f"mode must be auto, python or compiled, got {mode!r}")
-    _KERNEL.mode = mode
-    return _KERNEL.pick(0) is not None
+    lla[0] = lat + 0.5 * (vn + vn1) * dt / rmh
+    lla[1] = lon + 0.5 * (ve + ve1) * dt / (rnh * cl)
+    if not hold_height:
+        lla[2] = h + 0.5 * (vu + vu1) * dt
+    vel[0] = ve1
+    vel[1] = vn1
+    vel[2] = vu1
+    q[0] = n0
+    q[1] = n1
+    q[2] = n2
+    q[3] = n3
+    acc[0] = ae
+    acc[1] = an
+    acc[2] = au
+    prev_th[0] = wx
+    prev_th[1] = wy
+    prev_th[2] = wz
+    prev_v[0] = fx
+    prev_v[1] = fy
+    prev_v[2] = fz
+    sf = sd["sf_enu"]
+    sf[0] = fe
+    sf[1] = fn
+    sf[2] = fu

@@ -8,13 +8,27 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from inalign_core import earth
+from inalign_core import earth, ekf
 from inalign_core import error_model as em
 from inalign_core import rotation as rot
-from inalign_core.ekf import ErrorStateEkf
 from inalign_core.imu import NoiseModel, gauss_markov_discrete
 from inalign_core.strapdown import Strapdown
 from inalign_core.types import FloatArray
+
+
+def van_loan(F: FloatArray, Qc: FloatArray, dt: float) -> tuple[FloatArray, FloatArray]:
+    """Exact ``Phi = expm(F dt)`` and ``Qd = int_0^dt Phi(s) Qc Phi(s)^T ds`` (C. F. Van Loan,
+    "Computing integrals involving the matrix exponential", IEEE TAC 23(3), 1978): the
+    reference the series are tested against."""
+    n = F.shape[0]
+    M = np.zeros((2 * n, 2 * n))
+    M[:n, :n] = -F
+    M[:n, n:] = Qc
+    M[n:, n:] = F.T
+    E = scipy.linalg.expm(M * dt)
+    Phi = E[n:, n:].T
+    Qd = Phi @ E[:n, n:]
+    return Phi, 0.5 * (Qd + Qd.T)
 
 
 def _model(
@@ -152,7 +166,7 @@ def _max_rel_q_error(Qa: FloatArray, Qb: FloatArray) -> float:
 def test_second_order_series_matches_van_loan_at_the_filter_rate(moving: bool) -> None:
     F, Qc = _realistic_pair(moving)
     Phi, Qd = em.discretize(F, Qc, 0.01, order=2)
-    Phi_ref, Qd_ref = em.van_loan(F, Qc, 0.01)
+    Phi_ref, Qd_ref = van_loan(F, Qc, 0.01)
     assert np.max(np.abs(Phi - Phi_ref)) < 1e-5 * np.max(np.abs(Phi_ref))
     assert _max_rel_q_error(Qd, Qd_ref) < 1e-5
 
@@ -161,12 +175,33 @@ def test_second_order_series_matches_van_loan_at_the_filter_rate(moving: bool) -
 def test_third_order_series_matches_van_loan_over_one_second(moving: bool) -> None:
     F, Qc = _realistic_pair(moving)
     Phi, Qd = em.discretize(F, Qc, 1.0, order=3)
-    Phi_ref, Qd_ref = em.van_loan(F, Qc, 1.0)
+    Phi_ref, Qd_ref = van_loan(F, Qc, 1.0)
     assert np.max(np.abs(Phi - Phi_ref)) < 1e-4 * np.max(np.abs(Phi_ref))
     assert _max_rel_q_error(Qd, Qd_ref) < 1e-5
     # ... while the second-order series misses the position <- bias (g dt^3 / 6) chain.
     Phi2, _ = em.discretize(F, Qc, 1.0, order=2)
     assert np.max(np.abs(Phi2 - Phi_ref)) > 1e-2 * np.max(np.abs(Phi_ref))
+
+
+@pytest.mark.parametrize("moving", [False, True])
+@pytest.mark.parametrize("dt", [1.7, 60.0, 3600.0])
+def test_a_long_step_is_the_exact_solution_doubled_up(moving: bool, dt: float) -> None:
+    # A gap in the data: one prediction over the whole of it (series of dt / 2^k doubled k
+    # times) against the matrix exponential.
+    F, Qc = _realistic_pair(moving)
+    n = F.shape[0]
+    Phi, Qd = np.empty((n, n)), np.empty((n, n))
+    em.discretize_kernel(F, Qc, dt, Phi, Qd)
+    Phi_ref, Qd_ref = van_loan(F, Qc, dt)
+    # Each doubling adds the series' rounding: 12 of them over the hour.
+    limit = 1e-4 if dt <= 60.0 else 5e-4
+    assert np.max(np.abs(Phi - Phi_ref)) < 1e-5 * np.max(np.abs(Phi_ref))
+    assert _max_rel_q_error(Qd, Qd_ref) < limit
+    P = np.eye(n) * 1e-4
+    P_ref = Phi_ref @ P @ Phi_ref.T + Qd_ref
+    ekf.predict(P, F, Qc, dt)
+    assert _max_rel_q_error(P, P_ref) < limit
+    np.testing.assert_array_equal(P, P.T)
 
 
 def test_van_loan_reproduces_the_exact_gauss_markov_discretisation() -> None:
@@ -178,7 +213,7 @@ def test_van_loan_reproduces_the_exact_gauss_markov_discretisation() -> None:
     )[em.GYRO_BIAS, em.GYRO_BIAS]
     Qc[em.GYRO_BIAS, em.GYRO_BIAS] = model.noise_density(np.eye(3))[em.GYRO_BIAS, em.GYRO_BIAS]
     dt = 7.0
-    Phi, Qd = em.van_loan(F, Qc, dt)
+    Phi, Qd = van_loan(F, Qc, dt)
     phi_ref, var_ref = gauss_markov_discrete(
         noise.gyro_bias_instability_rad_s, noise.gyro_bias_tau_s, dt
     )
@@ -220,7 +255,7 @@ def test_gauss_markov_bias_forgets_its_prior_but_random_walk_keeps_it() -> None:
         F = model.system_matrix(np.eye(3), np.zeros(3), np.zeros(3), 0.7, 0.0)
         Qc = model.noise_density(np.eye(3))
         sub = em.ACCEL_BIAS
-        Phi, Qd = em.van_loan(F[sub, sub], Qc[sub, sub], 1.0)
+        Phi, Qd = van_loan(F[sub, sub], Qc[sub, sub], 1.0)
         P = np.eye(3) * sigma0**2
         for _ in range(1000):
             P = Phi @ P @ Phi.T + Qd
@@ -321,10 +356,9 @@ def test_predicted_errors_match_a_monte_carlo_of_the_nonlinear_strapdown() -> No
             np.full(3, sigma_ba**2),
         ]
     )
-    f = ErrorStateEkf(P0)
     for _ in range(int(duration)):
-        f.predict(Phi, Qd)
-    predicted = np.sqrt(np.diag(f.P)[:9])
+        ekf.predict_discrete(P0, Phi, Qd)
+    predicted = np.sqrt(np.diag(P0)[:9])
     observed = np.sqrt(np.mean(errors**2, axis=0))
     # 200 runs estimate a standard deviation to about 5 % (1 sigma).
     np.testing.assert_allclose(observed / predicted, 1.0, atol=0.15)

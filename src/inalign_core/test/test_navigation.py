@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
+import subprocess
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 import pytest
 
-from inalign_core import earth, ekf
+from inalign_core import earth
 from inalign_core import error_model as em
 from inalign_core import navigation as nav
 from inalign_core import rotation as rot
 from inalign_core.imu import NoiseModel
 from inalign_core.simulate import exact_imu, make_scenario
+from inalign_core.strapdown import NavState, integrate_rates
 from inalign_core.types import FloatArray
 
 BoolArray = npt.NDArray[np.bool_]
@@ -178,35 +182,68 @@ def test_gyrocompassing_with_a_tactical_gyro_stops_at_the_east_bias_floor() -> N
     assert yaw_sd < math.radians(15.0)
 
 
-def _alignment_tilt_error_deg() -> float:
-    noise = NoiseModel.gx2()
-    data = _static(None, noise, duration_s=20.0, rate_hz=100.0)
-    init = _initial(noise, phi0=np.radians([2.0, -1.5, 0.0]), att_sd=np.radians([3.0, 3.0, 5.0]))
-    navigator = nav.Navigator(init, noise)
-    out = navigator.process(
-        data.stamps, data.gyro, data.accel, None, np.ones(len(data.stamps), bool)
+# A static alignment with ideal sensors from a 2 deg initial tilt, ZUPT and ZARU at 20 Hz;
+# prints the tilt error left, deg. Run as a script so that the same source can run as plain
+# Python (NUMBA_DISABLE_JIT=1), where one function of it can be replaced.
+_LEVELING = """
+import math, sys
+import numpy as np
+from inalign_core import earth, ekf, rotation as rot
+from inalign_core.imu import NoiseModel
+from inalign_core.navigation import NavConfig, NavInitialState, Navigator
+
+if sys.argv[1] == "flipped":
+    correct = ekf.rotate_by_phi
+    ekf.rotate_by_phi = lambda w, x, y, z, px, py, pz: correct(w, x, y, z, -px, -py, -pz)
+lat, rate, n = math.radians(45.0), 100.0, 801
+q_true = rot.euler_to_quat(0.05, -0.03, 1.1)
+C = rot.quat_to_dcm(q_true)
+phi0 = np.radians([2.0, -1.5, 0.0])
+noise = NoiseModel.gx2()
+initial = NavInitialState(
+    stamp_s=0.0,
+    q_enu_flu=rot.quat_multiply(rot.rotvec_to_quat(-phi0), q_true),
+    lat_rad=lat,
+    lon_rad=0.0,
+    h_m=0.0,
+    attitude_cov_rad2=np.radians([3.0, 3.0, 5.0]) ** 2,
+    gyro_bias_cov=noise.gyro_bias_sigma_rad_s**2,
+    accel_bias_cov=noise.accel_bias_sigma_m_s2**2,
+)
+navigator = Navigator(initial, noise, NavConfig(filter_rate_hz=20.0, mag_heading=False))
+gyro = np.tile(C.T @ earth.earth_rate_enu(lat), (n, 1))
+accel = np.tile(C.T @ np.array([0.0, 0.0, float(earth.gravity(lat, 0.0))]), (n, 1))
+out = navigator.process(np.arange(n) / rate, gyro, accel, None, np.ones(n, bool))
+phi = rot.quat_to_rotvec(rot.quat_multiply(q_true, rot.quat_conjugate(out.q_enu_flu[-1])))
+print(math.degrees(float(np.max(np.abs(phi[:2])))))
+"""
+
+
+def _leveling_error_deg(*args: str, env: dict[str, str] | None = None) -> float:
+    done = subprocess.run(
+        [sys.executable, "-c", _LEVELING, *args],
+        env={**os.environ, **(env or {})},
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=True,
     )
-    return float(np.degrees(np.max(np.abs(_phi_error(Q_TRUE, out.q_enu_flu[-1])[:2]))))
+    return float(done.stdout.strip().splitlines()[-1])
 
 
-def test_static_alignment_levels_the_unit() -> None:
-    # Ideal sensors, 2 deg initial tilt: after 20 s of ZUPT/ZARU the tilt error is the
-    # prior-weighted share of the (zero) bias floor.
-    assert _alignment_tilt_error_deg() < 0.02
+def test_static_alignment_levels_the_unit_compiled_and_as_plain_python() -> None:
+    # After 8 s of ZUPT/ZARU the tilt error is the prior-weighted share of the (zero) bias
+    # floor; the compiled kernels and the same source run as Python agree.
+    compiled = _leveling_error_deg("as-is")
+    plain = _leveling_error_deg("as-is", env={"NUMBA_DISABLE_JIT": "1"})
+    assert compiled < 0.02
+    assert plain == pytest.approx(compiled, rel=1e-9, abs=1e-12)
 
 
-def test_flipped_attitude_feedback_sign_makes_the_alignment_fail(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    correct = ekf.correct_attitude
-
-    def flipped(q: FloatArray, phi: FloatArray) -> FloatArray:
-        return correct(q, -phi)
-
-    monkeypatch.setattr(ekf, "correct_attitude", flipped)
-    with pytest.raises(AssertionError):
-        test_static_alignment_levels_the_unit()
-    assert _alignment_tilt_error_deg() > 1.0
+def test_flipped_attitude_feedback_sign_makes_the_alignment_fail() -> None:
+    # The one place where the attitude feedback is applied (ekf.rotate_by_phi), its sign
+    # flipped: the tilt error does not go.
+    assert _leveling_error_deg("flipped", env={"NUMBA_DISABLE_JIT": "1"}) > 1.0
 
 
 def test_magnetometer_heading_aligns_yaw_and_keeps_the_tilt_coupling() -> None:
@@ -230,7 +267,7 @@ def test_magnetometer_heading_aligns_yaw_and_keeps_the_tilt_coupling() -> None:
     yaw_err = _phi_error(Q_TRUE, out.q_enu_flu[-1])[2]
     yaw_sd = math.sqrt(out.pose_cov[-1][5, 5])
     assert abs(yaw_err) < 3.0 * yaw_sd
-    assert navigator.ekf.accepted["mag_heading"] == pytest.approx(300, abs=2)
+    assert navigator.accepted["mag_heading"] == pytest.approx(300, abs=2)
     # A tilt error about north turns the field's dip into a heading error (tan I times
     # the tilt): the unobservable bias/g tilt floor sets the heading floor, not the 300
     # magnetometer readings (which alone would give 2 deg / sqrt(300) = 0.12 deg).
@@ -343,13 +380,12 @@ def test_navigation_follows_an_exact_pendulum_swing() -> None:
     ],
     ids=["imu-rate", "moving-10hz"],
 )
-def test_batch_chunks_and_single_steps_give_identical_outputs(
-    config: nav.NavConfig, code: str
-) -> None:
+def test_batch_chunks_and_single_steps_give_identical_outputs(config: nav.NavConfig) -> None:
     stamps, gyro, accel, mag, static = _moving_record()
     static = static.copy()
     static[702:760] = True
-    whole = _moving_navigator(stamps[0], config).process(stamps, gyro, accel, mag, static)
+    whole_navigator = _moving_navigator(stamps[0], config)
+    whole = whole_navigator.process(stamps, gyro, accel, mag, static)
     chunked = _moving_navigator(stamps[0], config)
     parts = []
     edges = [0, 1, 7, 150, 151, 355, 600, 703, 833, len(stamps)]
@@ -360,14 +396,6 @@ def test_batch_chunks_and_single_steps_give_identical_outputs(
     for k in range(800):
         steps.append(stepper.step(stamps[k], gyro[k], accel[k], mag[k], bool(static[k])))
         bias_after.append(stepper.accel_bias_m_s2)
-    # Samples given as floats, the live node's way.
-    sampler = _moving_navigator(stamps[0], config)
-    samples = [
-        sampler.process_sample(
-            float(stamps[k]), gyro[k].tolist(), accel[k].tolist(), mag[k].tolist(), bool(static[k])
-        )
-        for k in range(800)
-    ]
     # One by one, a sample's accelerometer bias is the Navigator's after it (what the live
     # node publishes with it); in blocks, each sample still gets its own.
     stepped_bias = [s.accel_bias_m_s2[0] for s in steps if s is not None]
@@ -381,10 +409,8 @@ def test_batch_chunks_and_single_steps_give_identical_outputs(
         np.testing.assert_array_equal(joined, getattr(whole, name))
         stepped = np.concatenate([getattr(s, name) for s in steps if s is not None])
         np.testing.assert_array_equal(stepped, getattr(whole, name)[:800])
-        sampled = np.concatenate([getattr(s, name) for s in samples])
-        np.testing.assert_array_equal(sampled, getattr(whole, name)[:800])
-    assert sampler.stats == stepper.stats
-    np.testing.assert_array_equal(sampler.covariance, stepper.covariance)
+    assert chunked.stats == whole_navigator.stats
+    np.testing.assert_array_equal(chunked.covariance, whole_navigator.covariance)
 
 
 def test_covariance_published_between_epochs_while_moving_follows_the_imu_rate_filter() -> None:
@@ -432,8 +458,8 @@ def test_a_rest_starting_inside_a_moving_interval_gets_no_motion_in_its_zero_rat
         init, noise, nav.NavConfig(moving_filter_rate_hz=10.0, mag_heading=False)
     )
     navigator.process(t, gyro, accel, None, static)
-    assert navigator.ekf.rejected == {}
-    assert navigator.ekf.accepted["zaru"] == n - n_turn - 1
+    assert navigator.rejected == {}
+    assert navigator.accepted["zaru"] == n - n_turn - 1
     np.testing.assert_allclose(navigator.gyro_bias_rad_s, 0.0, atol=1e-6)
 
 
@@ -526,3 +552,39 @@ def test_invalid_inputs_raise_navigation_error() -> None:
     )
     with pytest.raises(nav.NavigationError, match="positive definite"):
         nav.Navigator(bad, noise)
+
+
+def test_readings_are_integrated_with_the_bias_and_scale_estimates_removed() -> None:
+    # Unaided (no rest), the Navigator's attitude and velocity are the strapdown's over the
+    # readings corrected by its estimates: (raw - bias) / (1 + scale).
+    rng = np.random.default_rng(8)
+    n, rate = 400, 100.0
+    t = 10.0 + np.arange(n) / rate
+    gyro = rng.normal(0.0, 0.3, (n, 3))
+    accel = rng.normal(0.0, 0.5, (n, 3)) + np.array([0.0, 0.0, 9.8])
+    bg, ba = np.array([1e-3, -2e-3, 5e-4]), np.array([0.02, -0.01, 0.03])
+    sg, sa = np.array([1e-3, 0.0, -2e-3]), np.array([0.0, 5e-4, 1e-3])
+    q0 = rot.euler_to_quat(0.3, 0.1, -1.0)
+    initial = nav.NavInitialState(
+        stamp_s=t[0],
+        q_enu_flu=q0,
+        lat_rad=0.4,
+        lon_rad=0.0,
+        h_m=0.0,
+        attitude_cov_rad2=np.full(3, 1e-4),
+        gyro_bias_cov=np.full(3, 1e-6),
+        accel_bias_cov=np.full(3, 1e-4),
+        gyro_bias_rad_s=bg,
+        accel_bias_m_s2=ba,
+        gyro_scale=sg,
+        accel_scale=sa,
+    )
+    navigator = nav.Navigator(initial, NoiseModel.gx2(), nav.NavConfig(scale_factors=True))
+    out = navigator.process(t, gyro, accel)
+    reference = integrate_rates(
+        NavState(q0, np.zeros(3), 0.4, 0.0, 0.0), t, (gyro - bg) / (1 + sg), (accel - ba) / (1 + sa)
+    )
+    np.testing.assert_allclose(out.q_enu_flu, reference.q_enu_flu, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.vel_enu_m_s, reference.v_enu, rtol=0, atol=1e-11)
+    np.testing.assert_allclose(out.pos_enu_m, reference.enu_m, rtol=0, atol=1e-10)
+    assert navigator.accepted == {} and navigator.stats.filter_steps > 300

@@ -69,9 +69,7 @@ def test_the_alignments_last_sample_is_ignored_even_a_float_step_later() -> None
 
 @pytest.mark.parametrize("mode", ["full", "coarse"])
 @pytest.mark.parametrize("calibrated", [False, True])
-def test_samples_given_as_floats_navigate_as_blocks_of_one(
-    mode: str, calibrated: bool, code: str
-) -> None:
+def test_samples_one_by_one_navigate_as_one_block(mode: str, calibrated: bool) -> None:
     sim, result, noise = _aligned(20.0, seed=3)
     calibration = (
         Calibration(
@@ -83,7 +81,7 @@ def test_samples_given_as_floats_navigate_as_blocks_of_one(
         else None
     )
     config = _session_config(sim, mode)
-    blocks, floats = (NavigationSession(result, noise, calibration, config) for _ in range(2))
+    whole, single = (NavigationSession(result, noise, calibration, config) for _ in range(2))
     k0 = int(np.searchsorted(sim.stamps, result.window_end_s)) - 2  # the last two, and the end
     t = sim.stamps[k0 : k0 + 900].copy()
     w = sim.gyro_rad_s[k0 : k0 + 900].copy()
@@ -95,33 +93,32 @@ def test_samples_given_as_floats_navigate_as_blocks_of_one(
     t[400:] += 0.5  # a gap
     m[500:520] = np.nan  # no magnetometer
     m[600, 0] = np.nan
-    for k in range(t.shape[0]):
-        mag = None if 700 <= k < 710 else m[k]
-        expected = blocks.process(
-            t[k : k + 1], w[k : k + 1], f[k : k + 1], None if mag is None else m[k : k + 1]
+    # One by one, as a live node gives them; those without a magnetometer reading (None)
+    # are the block's NaN rows.
+    parts = [
+        single.process(
+            t[k : k + 1], w[k : k + 1], f[k : k + 1], None if 700 <= k < 710 else m[k : k + 1]
         )
-        got = floats.process_sample(
-            float(t[k]), w[k].tolist(), f[k].tolist(), None if mag is None else mag.tolist()
-        )
-        for name in (
-            "stamp_s",
-            "q_enu_flu",
-            "pos_enu_m",
-            "vel_body_m_s",
-            "pose_cov",
-            "twist_cov",
-            "accel_bias_m_s2",
-        ):
-            np.testing.assert_array_equal(
-                getattr(got, name), getattr(expected, name), err_msg=f"{name} at {k}"
-            )
-    assert floats.navigator.stats == blocks.navigator.stats
-    assert floats.static_samples == blocks.static_samples
+        for k in range(t.shape[0])
+    ]
+    m[700:710] = np.nan
+    expected = whole.process(t, w, f, m)
+    for name in (
+        "stamp_s",
+        "q_enu_flu",
+        "pos_enu_m",
+        "vel_body_m_s",
+        "pose_cov",
+        "twist_cov",
+        "accel_bias_m_s2",
+    ):
+        got = np.concatenate([getattr(part, name) for part in parts])
+        np.testing.assert_array_equal(got, getattr(expected, name), err_msg=name)
+    assert single.navigator.stats == whole.navigator.stats
+    assert single.static_samples == whole.static_samples
     if mode == "full":
-        assert 0 < floats.static_samples < t.shape[0]
-    stats = floats.navigator.stats
+        assert 0 < single.static_samples < t.shape[0]
+    stats = single.navigator.stats
     assert stats.before_start == 3 and stats.non_finite == 2 and stats.non_monotonic == 1
-    np.testing.assert_array_equal(floats.navigator.covariance, blocks.navigator.covariance)
-    np.testing.assert_array_equal(
-        floats.navigator.gyro_bias_rad_s, blocks.navigator.gyro_bias_rad_s
-    )
+    np.testing.assert_array_equal(single.navigator.covariance, whole.navigator.covariance)
+    np.testing.assert_array_equal(single.navigator.gyro_bias_rad_s, whole.navigator.gyro_bias_rad_s)

@@ -230,7 +230,7 @@ def test_streaming_gives_the_batch_decisions_for_any_chunking() -> None:
         assert_identical(got, batch)
 
 
-def test_samples_as_floats_get_the_decisions_of_blocks(code: str) -> None:
+def test_samples_one_by_one_get_the_decisions_of_blocks() -> None:
     sim = simulate.simulate(simulate.make_scenario("stop-and-go", duration_s=30.0), "gx2", seed=3)
     cfg = GlrtConfig.from_noise_model(NoiseModel.gx2(), sim.scenario.rate_hz)
     statistic, whole = WindowDecision(cfg).update(sim.gyro_rad_s, sim.accel_m_s2)
@@ -241,7 +241,9 @@ def test_samples_as_floats_get_the_decisions_of_blocks(code: str) -> None:
     # show the windows the samples before left), one by one on, a block again.
     for size in [1] * (cfg.window + 30) + [57] + [1] * 400 + [50]:
         if size == 1:
-            got.append(mixed.update_one(sim.gyro_rad_s[k].tolist(), sim.accel_m_s2[k].tolist()))
+            one, flag = mixed.update(sim.gyro_rad_s[k : k + 1], sim.accel_m_s2[k : k + 1])
+            np.testing.assert_array_equal(one, statistic[k : k + 1])
+            got.extend(flag)
         else:
             block, flags = mixed.update(sim.gyro_rad_s[k : k + size], sim.accel_m_s2[k : k + size])
             np.testing.assert_array_equal(block, statistic[k : k + size])

@@ -10,7 +10,7 @@ it. A failed alignment publishes nothing but an ERROR diagnostic with its reason
 `alignment/restart`, or until the stamps jump back by more than a second (a looping bag),
 which also starts a new alignment. From a result (or a failure) to the next restart the
 node does not listen to `imu/mag`: nothing needs it, and each message costs the driver a
-delivery and this node a wake-up (0.8 % of a core at 100 Hz, measured).
+delivery and this node a wake-up.
 """
 
 from __future__ import annotations
@@ -28,16 +28,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
+from gx2_driver.messages import stamp_parts
 from inalign_core.alignment import Aligner, AlignmentResult, AlignmentState, compass_heading_deg
 from inalign_core.imu import Calibration
 from inalign_core.rotation import quat_to_euler
 from inalign_nodes import params
-from inalign_nodes.conversions import (
-    alignment_row,
-    fill,
-    initial_pose_row,
-    stamp_parts,
-)
+from inalign_nodes.conversions import alignment_row, fill, initial_pose_row
 from inalign_nodes.node_support import (
     JUMP_BACK_S,
     LATCHED_QOS,

@@ -13,7 +13,6 @@ one numpy array. The tests check the bytes against rclpy's and rosbags' serialis
 from __future__ import annotations
 
 import functools
-import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -21,9 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from gx2_driver.messages import ENCAPSULATION_LE as _ENCAPSULATION_LE
+from gx2_driver.messages import STAMP as _STAMP
+from gx2_driver.messages import frame_prefix
 from inalign_core.types import FloatArray
-
-_ENCAPSULATION_LE = b"\x00\x01\x00\x00"
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 MAG_TYPE = "sensor_msgs/msg/MagneticField"
@@ -38,13 +38,6 @@ DOUBLES = {
     ODOMETRY_TYPE: 85,  # pose 7, cov 36, twist 6, cov 36
 }
 HAS_CHILD_FRAME = {ODOMETRY_TYPE}
-
-
-def _string(text: str, offset: int) -> tuple[bytes, int]:
-    """A CDR string at `offset` (after alignment to 4): its bytes and the offset past it."""
-    pad = (-offset) % 4
-    data = text.encode("utf-8") + b"\x00"
-    return b"\x00" * pad + len(data).to_bytes(4, "little") + data, offset + pad + 4 + len(data)
 
 
 @dataclass(frozen=True)
@@ -69,28 +62,16 @@ def layout(msgtype: str, frame_id: str, child_frame_id: str = "") -> Layout:
     """The layout of `msgtype` messages whose header says `frame_id`."""
     if msgtype not in DOUBLES:
         raise KeyError(f"no fixed CDR layout for {msgtype}")
-    # Offsets count from after the 4-byte encapsulation header: the header's stamp is 0..8.
-    prefix, offset = _string(frame_id, 8)
-    if msgtype in HAS_CHILD_FRAME:
-        child, offset = _string(child_frame_id, offset)
-        prefix += child
-    pad = (-offset) % 8
-    return Layout(msgtype, prefix + b"\x00" * pad, DOUBLES[msgtype])
-
-
-def nanoseconds(stamp_s: float) -> int:
-    """The whole nanoseconds nearest to a stamp in seconds.
-
-    Seconds and fraction are rounded apart: ``stamp * 1e9`` alone is off by up to 128 ns at
-    today's Unix times (float64 spacing there is 238 ns), and its decoded stamp can come
-    back one float step away from the original.
-    """
-    sec = math.floor(stamp_s)
-    return sec * 1_000_000_000 + round((stamp_s - sec) * 1e9)
+    child = child_frame_id if msgtype in HAS_CHILD_FRAME else None
+    return Layout(msgtype, frame_prefix(frame_id, child), DOUBLES[msgtype])
 
 
 def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.NDArray[np.uint8]:
-    """Serialise N messages: returns an (N, size) byte array, one message per row.
+    """Serialise N messages: returns an (N, size) byte array, one message per row, the bytes
+    :class:`gx2_driver.messages.MessageBytes` gives each (tested).
+
+    A replay writes hundreds of thousands of messages: as one array a block of them costs
+    a few numpy operations, where the live nodes serialise one message at a time.
 
     Parameters
     ----------
@@ -103,7 +84,7 @@ def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.N
     whole = np.floor(stamps)
     total_ns = whole.astype(np.int64) * 1_000_000_000 + np.round((stamps - whole) * 1e9).astype(
         np.int64
-    )  # as nanoseconds() does
+    )  # as gx2_driver.messages.stamp_parts does
     sec, nsec = np.divmod(total_ns, 1_000_000_000)
     out = np.empty((stamps.shape[0], lay.size), dtype=np.uint8)
     out[:, :4] = np.frombuffer(_ENCAPSULATION_LE, dtype=np.uint8)
@@ -112,23 +93,6 @@ def encode(lay: Layout, stamps_s: npt.ArrayLike, values: npt.ArrayLike) -> npt.N
     out[:, 12 : lay.values_offset] = np.frombuffer(lay.prefix, dtype=np.uint8)
     out[:, lay.values_offset :] = flat.astype("<f8").view(np.uint8).reshape(stamps.shape[0], -1)
     return out
-
-
-def encode_one(lay: Layout, stamp_s: float, values: Sequence[float]) -> bytes:
-    """One message as :func:`encode` serialises it (the same bytes), for a live node.
-
-    ``values``: the lay.doubles floats; one message packed with a few bytes operations
-    instead of the dozen array operations of the block encoder.
-    """
-    sec, nsec = divmod(nanoseconds(stamp_s), 1_000_000_000)
-    return b"".join(
-        (_ENCAPSULATION_LE, _STAMP.pack(sec, nsec), lay.prefix, _doubles(lay.doubles).pack(*values))
-    )
-
-
-@functools.lru_cache(maxsize=16)
-def _doubles(n: int) -> struct.Struct:
-    return struct.Struct(f"<{n}d")
 
 
 def decode(
@@ -212,6 +176,3 @@ class MessageDecoder:
             self._values.unpack_from(raw, self._offset),
             (self._frame_id),
         )
-
-
-_STAMP = struct.Struct("<iI")

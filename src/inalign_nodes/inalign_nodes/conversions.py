@@ -1,8 +1,8 @@
 """Core results to ROS message fields and back: the one place that knows ROS conventions.
 
 Messages are built as flat rows of float64 in the order of their fields (the CDR order of
-:mod:`inalign_nodes.cdr`), so the live nodes (:func:`fill`) and the replay (block CDR
-encoding) write the very same numbers. Quaternions change here, and only here, from the
+:mod:`inalign_nodes.cdr`), one function per message for the live nodes and the replay alike,
+so both write the very same numbers. Quaternions change here, and only here, from the
 core's scalar-first ``[w, x, y, z]`` to ROS's ``(x, y, z, w)``.
 
 `alignment/result` is a `sensor_msgs/Imu` used as a bundle: ``orientation`` (+ covariance)
@@ -14,7 +14,6 @@ stamp the end of the static window, the frame id the IMU frame.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -33,17 +32,10 @@ from inalign_core.rotation import (
     quat_to_xyzw,
 )
 from inalign_core.types import FloatArray
-from inalign_nodes import cdr
 
 IMU_DOUBLES = 37
 POSE_COV_DOUBLES = 43
 ODOMETRY_DOUBLES = 85
-
-
-def stamp_parts(stamp_s: float) -> tuple[int, int]:
-    """(sec, nanosec) of a stamp in seconds, rounded to the nanosecond."""
-    sec, nsec = divmod(cdr.nanoseconds(stamp_s), 1_000_000_000)
-    return int(sec), int(nsec)
 
 
 def stamp_seconds(stamp: Any) -> float:
@@ -194,85 +186,9 @@ def _calibrated_accel(
     return session.calibration.apply_accel(used)
 
 
-# The rotation block (rows and columns 3..5) of a 6x6 covariance, row-major: flat indices.
-_ROTATION_BLOCK = (21, 22, 23, 27, 28, 29, 33, 34, 35)
-
-
 def is_identity_mounting(q_base_imu: FloatArray) -> bool:
     """imu_link is base_link (``mounting_rpy_deg`` all zero, the default)."""
     return bool(q_base_imu.tolist() == [1.0, 0.0, 0.0, 0.0])
-
-
-def odometry_values(out: NavOutput, q_base_imu: FloatArray) -> list[list[float]]:
-    """The rows of :func:`odometry_rows` as lists of floats, the same numbers.
-
-    What a live node publishes, a few outputs at a time: numpy's per-call cost, paid a few
-    dozen times for each sample by the array code, is most of a node's CPU time at 100 Hz
-    (measured: 130 us against 55 us for one odometry message on a node's cold caches).
-    A mounting rotation takes the array code.
-    """
-    if not is_identity_mounting(q_base_imu):
-        rows: list[list[float]] = odometry_rows(out, q_base_imu).tolist()
-        return rows
-    n = len(out)
-    q = out.q_enu_flu.tolist()
-    fields = zip(
-        out.pos_enu_m.tolist(),
-        q,
-        out.pose_cov.reshape(n, 36).tolist(),
-        out.vel_body_m_s.tolist(),
-        out.omega_body_rad_s.tolist(),
-        out.twist_cov.reshape(n, 36).tolist(),
-        strict=True,
-    )
-    return [
-        [*pos, qk[1], qk[2], qk[3], qk[0], *pose, *vel, *omega, *twist]
-        for pos, qk, pose, vel, omega, twist in fields
-    ]
-
-
-def navigation_imu_values(
-    out: NavOutput,
-    session: NavigationSession,
-    t: Sequence[float] | FloatArray,
-    f_raw: Sequence[Sequence[float]] | FloatArray,
-    accel_var: float,
-) -> list[list[float]]:
-    """The rows of :func:`navigation_imu_rows` as lists of floats, the same numbers (see
-    :func:`odometry_values`); ``accel_var`` as :func:`accel_variance` gives it."""
-    n = len(out)
-    if n != len(t):
-        t_arr = np.asarray(t, dtype=np.float64)
-        f_arr = np.asarray(f_raw, dtype=np.float64)
-        rows: list[list[float]] = imu_data_rows(
-            out, _calibrated_accel(out, session, t_arr, f_arr) - out.accel_bias_m_s2, accel_var
-        ).tolist()
-        return rows
-    if not session.calibration.is_identity("accel"):
-        accel = session.calibration.apply_accel(f_raw).tolist()
-    elif isinstance(f_raw, np.ndarray):
-        accel = f_raw.tolist()
-    else:
-        accel = [list(a) for a in f_raw]
-    fields = zip(
-        out.q_enu_flu.tolist(),
-        out.pose_cov.reshape(n, 36).tolist(),
-        out.omega_body_rad_s.tolist(),
-        out.twist_cov.reshape(n, 36).tolist(),
-        accel,
-        out.accel_bias_m_s2.tolist(),
-        strict=True,
-    )
-    rows = []
-    for q, pose, omega, twist, a, bias in fields:
-        row = [q[1], q[2], q[3], q[0]]
-        row += [pose[i] for i in _ROTATION_BLOCK]
-        row += omega
-        row += [twist[i] for i in _ROTATION_BLOCK]
-        row += (a[0] - bias[0], a[1] - bias[1], a[2] - bias[2])
-        row += (accel_var, 0.0, 0.0, 0.0, accel_var, 0.0, 0.0, 0.0, accel_var)
-        rows.append(row)
-    return rows
 
 
 def fill(message: Any, row: npt.ArrayLike) -> Any:

@@ -17,6 +17,7 @@ import sys
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -43,7 +44,7 @@ from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 
-from inalign_core import filter_kernels, strapdown
+from inalign_core import navigation
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
 from inalign_nodes.conversions import row_of, stamp_seconds
@@ -304,9 +305,8 @@ CONFIG_ERRORS: tuple[type[BaseException], ...] = (
 def init_ros(argv: Sequence[str] | None) -> threading.Event:
     """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event.
 
-    The strapdown, the filter epochs and the outputs run compiled when numba is installed
-    (far fewer numpy calls per sample than the plain code); they are compiled, or loaded from
-    numba's cache, here, before any callback runs, not in the first callbacks.
+    The compiled kernels are compiled, or loaded from numba's cache, here, before any
+    subscription exists: not in the first callbacks.
 
     rclpy's own handlers shut the context down from under a running executor, whose take
     of a message then fails with a traceback; here the spin loop sees the event, returns,
@@ -316,8 +316,7 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
         args=list(argv) if argv is not None else sys.argv,
         signal_handler_options=SignalHandlerOptions.NO,
     )
-    strapdown.use_compiled("compiled")
-    filter_kernels.warm_up()
+    navigation.warm_up()
     stop = threading.Event()
 
     def on_signal(_signum: int, _frame: object) -> None:
@@ -328,10 +327,21 @@ def init_ros(argv: Sequence[str] | None) -> threading.Event:
     return stop
 
 
+def process_age_s() -> float:
+    """Seconds since this process started (Linux: from /proc; elsewhere NaN)."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        start_ticks = int(stat.rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return math.nan
+    return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+
+
 def freeze_start_up() -> None:
     """Take the objects made until now (modules, compiled kernels, nodes) out of the garbage
-    collector's passes: they stay for the life of the process, and a full pass over them
-    takes 12-17 ms of a running node (about 40,000 objects in the strapdown node)."""
+    collector's passes: they stay for the life of the process, and a full pass over tens of
+    thousands of them would interrupt a running node for milliseconds."""
     gc.collect()
     gc.freeze()
 
@@ -388,8 +398,10 @@ def run_nodes(
             print(f"{name}: {error}", file=sys.stderr)
             return 1
         executor = make_executor()
+        started = process_age_s()
         for node in nodes:
             executor.add_node(node)
+            node.get_logger().info(f"ready, {started:.2f} s after the process started")
         freeze_start_up()
         spin(executor, stop)
         executor.shutdown()

@@ -24,7 +24,6 @@ from typing import Any, TextIO
 import numpy as np
 
 from inalign_core import error_model as em
-from inalign_core import filter_kernels, strapdown
 from inalign_core.alignment import Aligner, AlignmentResult
 from inalign_core.imu import Calibration
 from inalign_core.navigation import NavOutput
@@ -287,7 +286,7 @@ class FilterTrace:
         nav = aligner._navigator
         if nav is None or (self.rows and self.rows[-1][0] == nav.stamp_s):
             return
-        sd = np.sqrt(np.diag(nav.ekf.P))
+        sd = np.sqrt(np.diag(nav.covariance))
         self.rows.append(
             np.concatenate(
                 [
@@ -320,16 +319,6 @@ def _json_default(value: Any) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    # A long bag switches to the compiled code for the run (below); the caller's choice
-    # comes back after it (the replay may run inside a longer-lived process).
-    mode = strapdown.loop_mode()
-    try:
-        return _run(args)
-    finally:
-        strapdown.use_compiled(mode)
-
-
-def _run(args: argparse.Namespace) -> int:
     replay = Replay(args)
     started = time.perf_counter()
     trace = FilterTrace()
@@ -337,11 +326,6 @@ def _run(args: argparse.Namespace) -> int:
         args.bag, imu_topic=args.imu_topic, mag_topic=args.mag_topic, block_size=ALIGNMENT_BLOCK
     ) as reader:
         progress = Progress(reader.duration_s)
-        if strapdown.compiled_pays_off(reader.imu_message_count):
-            # A long bag: the compiled strapdown, filter epochs and outputs from the start
-            # (a Navigator keeps the code it was made with).
-            strapdown.use_compiled("compiled")
-            filter_kernels.warm_up()
         with output_path(args.output, overwrite=args.overwrite) as out_dir:
             out_dir.mkdir()
             with replay.open_writer(out_dir / "bag", args.storage) as writer:

@@ -25,17 +25,18 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
-from inalign_core.alignment import MAX_ACCEL_M_S2, MAX_GYRO_RAD_S
+from gx2_driver.messages import IMU_DOUBLES, MessageBytes
+from inalign_core.alignment import RateEstimate
 from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.navigation import NavOutput
 from inalign_core.pipeline import NavigationSession, NavSessionConfig
 from inalign_core.types import FloatArray
-from inalign_nodes import cdr, params
+from inalign_nodes import params
 from inalign_nodes.conversions import (
-    accel_variance,
+    ODOMETRY_DOUBLES,
     mounting_quaternion,
-    navigation_imu_values,
-    odometry_values,
+    navigation_imu_rows,
+    odometry_rows,
     result_from_row,
     row_of,
     stamp_seconds,
@@ -57,34 +58,10 @@ from inalign_nodes.node_support import (
 
 WAITING = "waiting_for_alignment"
 NAVIGATING = "navigating"
-# The IMU rate is the median step of the first usable stamps, as the Aligner estimates it.
-RATE_SAMPLES = 21
 STALE_INPUT_S = 2.0
 
 # stamp s, gyro rad/s, accel m/s², magnetic field T (NaN without one): floats.
 Sample = tuple[float, Sequence[float], Sequence[float], Sequence[float]]
-
-
-class RateEstimate:
-    """The IMU rate from the first usable samples (finite, in range, stamps increasing)."""
-
-    def __init__(self) -> None:
-        self._stamps: list[float] = []
-        self.rate_hz: float | None = None
-
-    def add(self, stamp: float, gyro: Sequence[float], accel: Sequence[float]) -> None:
-        if self.rate_hz is not None:
-            return
-        usable = (
-            bool(np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel)))
-            and bool(np.all(np.abs(accel) <= MAX_ACCEL_M_S2))
-            and bool(np.all(np.abs(gyro) <= MAX_GYRO_RAD_S))
-        )
-        if not usable or (self._stamps and not stamp > self._stamps[-1]):
-            return
-        self._stamps.append(stamp)
-        if len(self._stamps) == RATE_SAMPLES:
-            self.rate_hz = float(1.0 / np.median(np.diff(self._stamps)))
 
 
 class StrapdownNode(Node):
@@ -106,6 +83,8 @@ class StrapdownNode(Node):
         self.odom_frame: str = values["odom_frame_id"]
         self.base_frame: str = values["base_frame_id"]
         self.frame_id = ""
+        self._odom_bytes = MessageBytes(self.odom_frame, ODOMETRY_DOUBLES, self.base_frame)
+        self._imu_bytes = ("", MessageBytes("", IMU_DOUBLES))
         self.mag = MagPairing()
         self.buffer: deque[Sample] = deque()
         self.rate = RateEstimate()
@@ -119,7 +98,6 @@ class StrapdownNode(Node):
         self.resets = 0
         self.published = 0
         self.last_pose_cov: FloatArray | None = None
-        self._accel_var = math.nan
         self._growth: tuple[float, float] | None = None
         self._growth_rate = math.nan
         self._frame_warned = False
@@ -177,14 +155,8 @@ class StrapdownNode(Node):
             self.buffer.popleft()
             if self.session is None:
                 self.discarded_waiting += 1
-        session = self.session
-        if session is not None:
-            # One sample as floats, the way with the fewest numpy calls (most of the node's
-            # time at 100 Hz); the same outputs as a block of one. (The session calibrates a
-            # NaN/Inf sample, which the Navigator then drops, with numpy's warnings off.)
-            out = session.process_sample(stamp, gyro, accel, mag)
-            if len(out):
-                self._publish(out, (stamp,), (accel,))
+        if self.session is not None:
+            self._navigate([(stamp, gyro, accel, mag)])
         elif self._pending is not None and self.rate.rate_hz is not None:
             self._start(self._pending)
 
@@ -228,7 +200,6 @@ class StrapdownNode(Node):
             self.get_logger().error(f"cannot navigate from alignment/result: {error}")
             self.session = None
             return
-        self._accel_var = accel_variance(self.session, self.rate.rate_hz or 1.0)
         self.last_pose_cov = None
         self._growth = None
         self._growth_rate = math.nan
@@ -257,32 +228,29 @@ class StrapdownNode(Node):
         if len(out):
             self._publish(out, t, f)
 
-    def _publish(
-        self,
-        out: NavOutput,
-        t: Sequence[float] | FloatArray,
-        f: Sequence[Sequence[float]] | FloatArray,
-    ) -> None:
+    def _publish(self, out: NavOutput, t: FloatArray, f: FloatArray) -> None:
         session = self.session
         assert session is not None
         self.last_pose_cov = out.pose_cov[-1]
-        # Serialised here with the replay's CDR encoder: the bytes a replay writes to its bag,
-        # at a fraction of the cost of filling rclpy message objects. Odometry first: it is
-        # what the latency is measured on. A topic nobody subscribes to gets nothing (its
-        # messages, volatile, would reach nobody): at 100 Hz this node took 7.4 % of a core
-        # without a subscriber on imu/data and 8.5 % with one (make bench).
+        # Serialised here, the bytes a replay writes to its bag, at a fraction of the cost of
+        # filling rclpy message objects. Odometry first: it is what the latency is measured
+        # on. A topic nobody subscribes to gets nothing: its messages, volatile, would reach
+        # nobody.
         stamps = out.stamp_s.tolist()
         if self.pub_odom.get_subscription_count():
-            odom_layout = cdr.layout(cdr.ODOMETRY_TYPE, self.odom_frame, self.base_frame)
-            odom = odometry_values(out, self.q_base_imu)
-            for stamp, values in zip(stamps, odom, strict=True):
-                self.pub_odom.publish(cdr.encode_one(odom_layout, stamp, values))
+            odom = self._odom_bytes
+            rows = odometry_rows(out, self.q_base_imu).tolist()
+            for stamp, values in zip(stamps, rows, strict=True):
+                self.pub_odom.publish(odom(stamp, values))
             self.published += len(out)
         if self.pub_imu.get_subscription_count():
-            imu_layout = cdr.layout(cdr.IMU_TYPE, self.frame_id)
-            imu = navigation_imu_values(out, session, t, f, self._accel_var)
-            for stamp, values in zip(stamps, imu, strict=True):
-                self.pub_imu.publish(cdr.encode_one(imu_layout, stamp, values))
+            if self._imu_bytes[0] != self.frame_id:
+                self._imu_bytes = (self.frame_id, MessageBytes(self.frame_id, IMU_DOUBLES))
+            imu = self._imu_bytes[1]
+            rate = self.rate.rate_hz or 1.0
+            rows = navigation_imu_rows(out, session, t, f, rate).tolist()
+            for stamp, values in zip(stamps, rows, strict=True):
+                self.pub_imu.publish(imu(stamp, values))
 
     def _reset(self) -> None:
         self.session = None

@@ -9,8 +9,8 @@ from nav_msgs.msg import Odometry
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Imu, MagneticField
 
+from gx2_driver.messages import MessageBytes, stamp_parts
 from inalign_nodes import cdr
-from inalign_nodes.conversions import stamp_parts
 
 CASES = [
     ("sensor_msgs/msg/Imu", Imu, "imu_link", ""),
@@ -131,14 +131,27 @@ def test_single_message_decoder_refuses_other_layouts() -> None:
         cdr.MessageDecoder("nav_msgs/msg/Odometry")
 
 
-def test_one_message_packs_to_the_bytes_of_the_block_encoder() -> None:
+@pytest.mark.parametrize(
+    ("msgtype", "frame_id", "child"),
+    [
+        ("nav_msgs/msg/Odometry", "odom", "base_link"),
+        ("nav_msgs/msg/Odometry", "o", "base_link_xyz"),
+        ("sensor_msgs/msg/Imu", "imu_link", None),
+        ("sensor_msgs/msg/Imu", "imu", None),
+        ("sensor_msgs/msg/MagneticField", "", None),
+    ],
+)
+def test_one_message_packs_to_the_bytes_of_the_block_encoder(
+    msgtype: str, frame_id: str, child: str | None
+) -> None:
     rng = np.random.default_rng(5)
-    lay = cdr.layout("nav_msgs/msg/Odometry", "odom", "base_link")
+    lay = cdr.layout(msgtype, frame_id, child or "")
     stamps = [1.0, 1734567890.123456789, 12.9999999996, 0.5e-9, 1.5e-9, 7.0000000005]
-    values = rng.normal(size=(len(stamps), 85))
+    values = rng.normal(size=(len(stamps), lay.doubles))
     block = cdr.encode(lay, stamps, values)
+    one = MessageBytes(frame_id, lay.doubles, child)
     for stamp, row, expected in zip(stamps, values, block, strict=True):
-        assert cdr.encode_one(lay, stamp, row) == expected.tobytes()
+        assert one(stamp, row.tolist()) == expected.tobytes()
 
 
 def test_a_decoded_stamp_survives_encoding_and_decoding_again() -> None:

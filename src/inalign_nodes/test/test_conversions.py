@@ -18,9 +18,7 @@ from inalign_nodes.conversions import (
     accel_variance,
     mounting_quaternion,
     navigation_imu_rows,
-    navigation_imu_values,
     odometry_rows,
-    odometry_values,
 )
 
 
@@ -110,7 +108,7 @@ def _session_outputs(
 
 @pytest.mark.parametrize("bad_sample", [False, True])
 @pytest.mark.parametrize("calibrated", [False, True])
-def test_the_list_messages_hold_the_numbers_of_the_array_rows(
+def test_imu_data_carries_each_samples_calibrated_acceleration_less_its_bias(
     calibrated: bool, bad_sample: bool
 ) -> None:
     calibration = (
@@ -122,10 +120,9 @@ def test_the_list_messages_hold_the_numbers_of_the_array_rows(
         else Calibration()
     )
     session, t, f, out = _session_outputs(calibration, bad_sample)
-    rate_hz = 100.0
-    imu = navigation_imu_values(out, session, t, f, accel_variance(session, rate_hz))
-    np.testing.assert_array_equal(np.array(imu), navigation_imu_rows(out, session, t, f, rate_hz))
-    for q_base_imu in (np.array([1.0, 0.0, 0.0, 0.0]), mounting_quaternion([0.0, 180.0, 30.0])):
-        odom = odometry_values(out, q_base_imu)
-        np.testing.assert_array_equal(np.array(odom), odometry_rows(out, q_base_imu))
-        assert all(type(v) is float for row in odom for v in row)
+    rows = navigation_imu_rows(out, session, t, f, 100.0)
+    used = np.isfinite(f).all(axis=1)
+    expected = calibration.apply_accel(f[used]) - out.accel_bias_m_s2
+    np.testing.assert_allclose(rows[:, 25:28], expected, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(rows[:, 28:37:4], accel_variance(session, 100.0))
+    np.testing.assert_array_equal(rows[:, 13:16], out.omega_body_rad_s)

@@ -196,40 +196,6 @@ def test_existing_output_is_not_overwritten_without_asking(
     assert code == 1 and "exists already" in err
 
 
-def test_a_long_bag_runs_compiled_with_the_numbers_of_the_numpy_code(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
-) -> None:
-    from inalign_core import filter_kernels, strapdown
-
-    if filter_kernels.load() is None:
-        pytest.skip("numba is not installed")
-    sim = _sim(rest_s=14.0, swing_s=8.0)
-    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
-    params = str(_params(tmp_path))
-    documents, odometry = [], []
-    for name, long in (("numpy", False), ("compiled", True)):
-        monkeypatch.setattr(strapdown, "compiled_pays_off", lambda _samples, long=long: long)
-        code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / name), "--params", params)
-        assert code == 0, err
-        # The caller's choice ("auto") is back after the run.
-        assert strapdown.loop_mode() == "auto"
-        documents.append(json.loads((tmp_path / name / "alignment.json").read_text()))
-        with AnyReader([tmp_path / name / "bag"]) as reader:
-            wanted = [c for c in reader.connections if c.topic == "/odometry/ins"]
-            rows = [
-                cdr.decode(cdr.ODOMETRY_TYPE, [raw])
-                for _, _, raw in reader.messages(connections=wanted)
-            ]
-        odometry.append(np.concatenate([r[1] for r in rows if r is not None]))
-    numpy_doc, compiled_doc = documents
-    for key in ("gyro_bias_rad_s", "accel_bias_m_s2", "gyro_bias_stddev_rad_s"):
-        np.testing.assert_allclose(compiled_doc[key], numpy_doc[key], rtol=1e-9, atol=1e-15)
-    assert compiled_doc["navigation"] == numpy_doc["navigation"]
-    assert odometry[0].shape == odometry[1].shape and odometry[0].shape[0] > 700
-    # Positions are differences of ECEF coordinates: 1e-9 m is their last bit.
-    np.testing.assert_allclose(odometry[1], odometry[0], rtol=1e-8, atol=1e-8)
-
-
 def _swing_bag(tmp_path: Path) -> tuple[Path, str]:
     """A bag of 12 s at rest and a 6 s swing, and the short-window parameter file."""
     sim = _sim(rest_s=12.0, swing_s=6.0)
