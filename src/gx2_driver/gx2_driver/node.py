@@ -126,6 +126,7 @@ class Gx2Node(Node):
                 ),
             ).value
         )
+        self._warn_undeclared_overrides()
         if record_name not in RECORDS:
             raise Gx2ConfigError(
                 f"record {record_name!r} is not one of {', '.join(sorted(RECORDS))}"
@@ -170,6 +171,24 @@ class Gx2Node(Node):
         self.create_service(Trigger, "imu/capture_gyro_bias", self._capture_gyro_bias)
         self.create_timer(1.0, self._publish_diagnostics)
         self.device.start()
+
+    def _warn_undeclared_overrides(self) -> None:
+        """A warning for each value given to the node (file, -p) that nothing declares.
+
+        A parameter file for the whole graph gives every node the filter nodes' shared `/**`
+        keys as well: those are not typos, and inalign_nodes (when installed) knows them.
+        """
+        undeclared = set(self._parameter_overrides) - set(self._parameters)
+        try:
+            from inalign_nodes.params import unknown_parameter_warnings
+        except ImportError:  # the driver on its own: nothing else could want them
+            warnings = [
+                f"parameter {n} is not one of gx2_node's: ignored" for n in sorted(undeclared)
+            ]
+        else:
+            warnings = unknown_parameter_warnings(undeclared)
+        for warning in warnings:
+            self.get_logger().warning(warning)
 
     def _read_stddevs(self) -> None:
         self._set_stddevs({n: float(self.get_parameter(n).value) for n in DEFAULT_STDDEV})

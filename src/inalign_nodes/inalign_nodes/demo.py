@@ -336,9 +336,10 @@ def prepare_output(path: Path) -> Path:
 
 
 def write_params(cfg: DemoConfig, link: Path) -> Path:
-    """The nodes' parameter file: the scenario's site, windows that fit its rest."""
+    """The nodes' parameter file: the scenario's site (shared), windows that fit its rest."""
     sc = cfg.scenario()
-    site = {
+    shared = {
+        "mode": "full",
         "latitude_deg": float(sc.lat_deg),
         "longitude_deg": float(sc.lon_deg),
         "height_m": float(sc.height_m),
@@ -346,16 +347,14 @@ def write_params(cfg: DemoConfig, link: Path) -> Path:
     }
     # The window ends when the swing starts: the longest rest the graph can see.
     align = {
-        **site,
-        "mode": "full",
         "min_static_s": round(min(10.0, 0.5 * cfg.rest_s), 3),
         "max_static_s": round(cfg.rest_s + 60.0, 3),
         "coarse_s": round(min(5.0, 0.25 * cfg.rest_s), 3),
     }
     doc = {
+        "/**": {"ros__parameters": shared},
         "gx2_node": {"ros__parameters": {"port": str(link), "device_time_scale": cfg.speed}},
         "alignment_node": {"ros__parameters": align},
-        "strapdown_node": {"ros__parameters": {**site, "mode": "full"}},
     }
     path = cfg.output / "params.yaml"
     header = "# inalign_demo: the nodes' parameters (also given to `inalign replay --params`)\n"

@@ -47,7 +47,13 @@ from inalign_core import filter_kernels, strapdown
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
 from inalign_nodes.conversions import row_of, stamp_seconds
-from inalign_nodes.params import ParameterFileError, ParamSpec, check_value, resolve
+from inalign_nodes.params import (
+    ParameterFileError,
+    ParamSpec,
+    check_value,
+    resolve,
+    unknown_parameter_warnings,
+)
 
 # Sensor streams: best effort (REP-2003 consumers) and deep enough that the filters, stalled
 # for seconds by a busy host, catch up without losing a sample (10 s at 100 Hz).
@@ -116,7 +122,19 @@ def declare_specs(node: Node, specs: tuple[ParamSpec, ...]) -> dict[str, Any]:
         default = list(spec.default) if isinstance(spec.default, list) else spec.default
         parameter = node.declare_parameter(spec.name, default, descriptor(spec))
         given[spec.name] = _plain(parameter.value)
+    warn_undeclared_overrides(node)
     return resolve(specs, given, f"{node.get_name()} parameters")
+
+
+def warn_undeclared_overrides(node: Node) -> None:
+    """A warning for each value given to ``node`` (file, -p) that no node of the graph declares.
+
+    rclpy keeps such values without a word; it has no public accessor for them, hence the
+    node's ``_parameter_overrides``. Call it once every parameter is declared.
+    """
+    undeclared = set(node._parameter_overrides) - set(node._parameters)
+    for warning in unknown_parameter_warnings(undeclared):
+        node.get_logger().warning(warning)
 
 
 def _plain(value: Any) -> Any:

@@ -6,12 +6,19 @@ turns them into the same core objects (:func:`aligner_config`, :func:`noise_mode
 :func:`nav_session_config`), so a replay runs with exactly the live graph's settings.
 Angles are in degrees and noise in the inertial convention (deg/√h, m/s/√h, deg/h, mg), as
 `inalign allan` writes them; the conversion to SI happens here, once.
+
+What the two filter nodes share (the site, the mode, the noise model, the detector) is
+written once, in a `/**` section of the parameter file, which ROS 2 gives to every node;
+each node's own section holds what is only its own. :func:`load_parameter_file` reads a file
+as rclpy does and refuses what rclpy would silently ignore (a misspelt section or key).
 """
 
 from __future__ import annotations
 
+import difflib
+import fnmatch
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,8 +31,30 @@ from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.pipeline import NavSessionConfig
 from inalign_nodes.calibration_io import read_calibration
 
+GX2_NODE = "gx2_node"
 ALIGNMENT_NODE = "alignment_node"
 STRAPDOWN_NODE = "strapdown_node"
+RECORDER_NODE = "inalign_recorder"
+# rclpy declares these on every node.
+ROS_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+# What gx2_node and inalign_recorder declare in their own modules (a test holds these names
+# to the running nodes): a parameter file for the graph may set them too.
+GX2_PARAMETERS = (
+    "port",
+    "baudrate",
+    "record",
+    "rate_hz",
+    "frame_id",
+    "use_enu_frame",
+    "linear_acceleration_stddev",
+    "angular_velocity_stddev",
+    "magnetic_field_stddev",
+    "orientation_stddev",
+    "time_offset",
+    "timestamp_source",
+    "device_time_scale",
+)
+RECORDER_PARAMETERS = ("topics", "output", "storage")
 
 
 class ParameterFileError(ValueError):
@@ -183,6 +212,17 @@ STRAPDOWN_PARAMS = (
 )
 
 
+# The parameters of each node of the graph, and those of the two filter nodes by name.
+NODE_PARAMETERS: dict[str, frozenset[str]] = {
+    GX2_NODE: frozenset(GX2_PARAMETERS),
+    ALIGNMENT_NODE: frozenset(s.name for s in ALIGNMENT_PARAMS),
+    STRAPDOWN_NODE: frozenset(s.name for s in STRAPDOWN_PARAMS),
+    RECORDER_NODE: frozenset(RECORDER_PARAMETERS),
+}
+GRAPH_PARAMETERS = ROS_PARAMETERS.union(*NODE_PARAMETERS.values())
+_SPEC_BY_NAME = {s.name: s for s in (*ALIGNMENT_PARAMS, *STRAPDOWN_PARAMS)}
+
+
 def check_value(spec: ParamSpec, value: Any, where: str) -> Any:
     """`value` converted to the spec's type and checked against its range and choices."""
     default = spec.default
@@ -233,10 +273,18 @@ def resolve(specs: tuple[ParamSpec, ...], given: Mapping[str, Any], where: str) 
 
 
 def load_parameter_file(path: str | Path) -> dict[str, dict[str, Any]]:
-    """The `ros__parameters` of each node in a ROS 2 parameter file, by node name.
+    """The parameters each node of the graph gets from a ROS 2 parameter file, by node name.
 
-    Keys like `/alignment_node`, `/**` and namespaced `/ns/alignment_node` are understood;
-    `/**` applies to every node.
+    Read as rclpy reads it: a section applies to the nodes its name matches
+    (`alignment_node`, `/alignment_node`, `/robot/alignment_node`; `/**` to every node, and
+    the node part of a name may hold the wildcards `*` and `?`); the sections apply in file
+    order, a later value replacing an earlier one; a node keeps the keys it declares. A node
+    of the graph that gets nothing from the file is left out.
+
+    Stricter than rclpy, which ignores what no node declares: a section that names no node
+    of the graph, a key that none of its nodes declares, a value out of its range and a
+    node's own value that a later wildcard section replaces (dead in ROS as well) are each a
+    :class:`ParameterFileError` naming the file, the section and the key.
     """
     path = Path(path)
     try:
@@ -248,20 +296,106 @@ def load_parameter_file(path: str | Path) -> dict[str, dict[str, Any]]:
     if not isinstance(data, dict):
         raise ParameterFileError(f"{path}: expected '<node>: ros__parameters: ...' mappings")
     nodes: dict[str, dict[str, Any]] = {}
+    # Where each node's value of a key came from: (section, whether it was a wildcard).
+    origin: dict[tuple[str, str], tuple[str, bool]] = {}
     for key, body in data.items():
+        section = str(key)
+        where = f"{path}: {section}"
         if not isinstance(body, dict) or not isinstance(body.get("ros__parameters"), dict):
-            raise ParameterFileError(f"{path}: {key} has no ros__parameters mapping")
-        name = "*" if str(key).endswith("/**") or key == "**" else str(key).rsplit("/", 1)[-1]
-        nodes.setdefault(name, {}).update(body["ros__parameters"])
+            raise ParameterFileError(f"{where} has no ros__parameters mapping")
+        matched, wildcard = _section_nodes(section, where)
+        values = _flattened(body["ros__parameters"])
+        _check_keys(values, matched, where)
+        for name, value in values.items():
+            if name in ROS_PARAMETERS:
+                continue
+            spec = _SPEC_BY_NAME.get(name)
+            checked = check_value(spec, value, where) if spec is not None else value
+            for node in matched:
+                if name not in NODE_PARAMETERS[node]:
+                    continue
+                before = origin.get((node, name))
+                if wildcard and before is not None and not before[1]:
+                    raise ParameterFileError(
+                        f"{path}: {name} of section {before[0]} is replaced by the later "
+                        f"section {section} (ROS 2 applies the sections in file order): put "
+                        f"{section} first"
+                    )
+                origin[(node, name)] = (section, wildcard)
+                nodes.setdefault(node, {})[name] = checked
     return nodes
+
+
+def _section_nodes(section: str, where: str) -> tuple[tuple[str, ...], bool]:
+    """The graph's nodes a section name matches, and whether it matches them by a wildcard."""
+    name = section.rstrip("/").rsplit("/", 1)[-1]
+    wildcard = any(c in name for c in "*?[")
+    pattern = "*" if name == "**" else name
+    matched = tuple(n for n in NODE_PARAMETERS if fnmatch.fnmatchcase(n, pattern))
+    if not matched:
+        nodes = ", ".join(NODE_PARAMETERS)
+        raise ParameterFileError(
+            f"{where}: no node of the graph has this name (did you mean "
+            f"{_closest(name, NODE_PARAMETERS)}?); the nodes are {nodes}, and /** is all of them"
+        )
+    return matched, wildcard
+
+
+def _check_keys(values: Mapping[str, Any], matched: tuple[str, ...], where: str) -> None:
+    """Every key declared by one of the section's nodes, or an error naming each that is not."""
+    known = set(ROS_PARAMETERS).union(*(NODE_PARAMETERS[n] for n in matched))
+    problems = []
+    for name in values:
+        if name in known:
+            continue
+        owners = [n for n in NODE_PARAMETERS if name in NODE_PARAMETERS[n]]
+        if owners:
+            problems.append(
+                f"{name} is a parameter of {' and '.join(owners)}, not of "
+                f"{' or '.join(matched)} (move it there, or to /** if the nodes share it)"
+            )
+        else:
+            problems.append(f"unknown parameter {name} (did you mean {_closest(name, known)}?)")
+    if problems:
+        raise ParameterFileError(f"{where}: {'; '.join(problems)}")
+
+
+def _flattened(values: Mapping[Any, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested mappings as dotted names, as ROS 2 reads them (`a: {b: 1}` is `a.b`)."""
+    flat: dict[str, Any] = {}
+    for key, value in values.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flattened(value, f"{name}."))
+        else:
+            flat[name] = value
+    return flat
+
+
+def _closest(name: str, candidates: Iterable[str]) -> str:
+    return difflib.get_close_matches(name, sorted(candidates), n=1, cutoff=0.0)[0]
+
+
+def unknown_parameter_warnings(undeclared: Iterable[str]) -> list[str]:
+    """One line for each parameter a node was given but did not declare, unless another
+    node of the graph declares it (a shared `/**` section holds the other nodes' keys).
+
+    rclpy does not say which section a value came from, so a key put into the wrong node's
+    section passes here; `inalign replay --params FILE` refuses it.
+    """
+    known = GRAPH_PARAMETERS - ROS_PARAMETERS
+    return [
+        f"parameter {name} (from --params-file or -p) is declared by no node of the graph: "
+        f"ignored (did you mean {_closest(name, known)}?)"
+        for name in sorted(set(undeclared) - GRAPH_PARAMETERS)
+    ]
 
 
 def node_values(
     nodes: Mapping[str, Mapping[str, Any]], node: str, specs: tuple[ParamSpec, ...], where: str
 ) -> dict[str, Any]:
     """The resolved values of one node from a loaded parameter file."""
-    given = {**nodes.get("*", {}), **nodes.get(node, {})}
-    return resolve(specs, given, f"{where} ({node})")
+    return resolve(specs, nodes.get(node, {}), f"{where} ({node})")
 
 
 def noise_model(values: Mapping[str, Any]) -> NoiseModel:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -122,6 +123,126 @@ def test_the_shipped_parameter_file_holds_the_defaults_and_loads_into_each_node(
             if key != "port":
                 assert driver.get_parameter(key).value == value, key
     finally:
+        driver.destroy_node()
+
+
+def test_the_shipped_file_writes_what_both_filter_nodes_take_once_in_the_wildcard() -> None:
+    sections = {k: set(v["ros__parameters"]) for k, v in yaml.safe_load(CONFIG.read_text()).items()}
+    align = {s.name for s in params.ALIGNMENT_PARAMS}
+    nav = {s.name for s in params.STRAPDOWN_PARAMS}
+    assert next(iter(sections)) == "/**", "the wildcard first: a node's section after it wins"
+    assert sections["/**"] == align & nav
+    assert sections[params.ALIGNMENT_NODE] == align - nav
+    assert sections[params.STRAPDOWN_NODE] == nav - align
+    assert sections[params.GX2_NODE] == set(params.GX2_PARAMETERS)
+
+
+WILDCARD_FILE = """\
+/**:
+  ros__parameters:
+    latitude_deg: 52.5
+    height_m: 34.0
+    mode: paper
+    gyro_arw_deg_sqrt_h: [0.3, 0.3, 0.4]
+    mounting_rpy_deg: [0.0, 0.0, 90.0]
+alignment_node:
+  ros__parameters:
+    latitude_deg: 50.0
+    min_static_s: 5.0
+    coarse_s: 2.0
+strapdown_node:
+  ros__parameters:
+    buffer_s: 3.0
+"""
+
+
+def test_nodes_started_with_a_wildcard_file_get_the_values_replay_reads_from_it(
+    context: Context, tmp_path: Path
+) -> None:
+    path = tmp_path / "params.yaml"
+    path.write_text(WILDCARD_FILE)
+    nodes = params.load_parameter_file(path)
+    args = ["--ros-args", "--params-file", str(path)]
+    for node_class, name, specs in (
+        (AlignmentNode, params.ALIGNMENT_NODE, params.ALIGNMENT_PARAMS),
+        (StrapdownNode, params.STRAPDOWN_NODE, params.STRAPDOWN_PARAMS),
+    ):
+        expected = params.node_values(nodes, name, specs, str(path))
+        node = node_class(context=context, cli_args=args)
+        try:
+            got = {s.name: node.get_parameter(s.name).value for s in specs}
+        finally:
+            node.destroy_node()
+        for spec in specs:
+            assert got[spec.name] == pytest.approx(expected[spec.name]), (name, spec.name)
+    assert nodes[params.ALIGNMENT_NODE]["latitude_deg"] == 50.0
+    assert nodes[params.STRAPDOWN_NODE]["latitude_deg"] == 52.5
+    assert nodes[params.STRAPDOWN_NODE]["mounting_rpy_deg"] == [0.0, 0.0, 90.0]
+
+
+TYPO_FILE = """\
+/**:
+  ros__parameters:
+    heigth_m: 3.0
+    mounting_rpy_deg: [0.0, 0.0, 90.0]
+    port: /dev/null
+alignment_node:
+  ros__parameters:
+    latitude_dge: 52.5
+"""
+
+
+def _warnings(text: str, node: str) -> list[str]:
+    return [line for line in text.splitlines() if line.startswith("[WARN]") and f"[{node}]" in line]
+
+
+def test_a_node_warns_once_for_each_given_key_that_no_node_of_the_graph_declares(
+    context: Context, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    from gx2_driver.node import Gx2Node
+
+    path = tmp_path / "params.yaml"
+    path.write_text(TYPO_FILE)
+    args = ["--ros-args", "--params-file", str(path)]
+    port = [Parameter("port", value=str(tmp_path / "none"))]
+    for make in (
+        lambda: AlignmentNode(context=context, cli_args=args),
+        lambda: StrapdownNode(context=context, cli_args=args),
+        lambda: Gx2Node(context=context, cli_args=args, parameter_overrides=port),
+    ):
+        make().destroy_node()
+    err = capfd.readouterr().err
+    align = _warnings(err, params.ALIGNMENT_NODE)
+    assert len(align) == 2, err
+    assert "heigth_m" in align[0] and "did you mean height_m?" in align[0]
+    assert "latitude_dge" in align[1] and "did you mean latitude_deg?" in align[1]
+    # The alignment_node section does not reach the others; /** keys of another node
+    # (mounting_rpy_deg, port) are not typos anywhere.
+    for node in (params.STRAPDOWN_NODE, params.GX2_NODE):
+        (warning,) = _warnings(err, node)
+        assert "heigth_m" in warning, err
+
+
+def test_the_driver_and_the_recorder_declare_the_names_the_file_check_knows(
+    context: Context, tmp_path: Path
+) -> None:
+    from gx2_driver.node import Gx2Node
+    from inalign_nodes.recorder import RecorderNode
+
+    driver = Gx2Node(context=context, parameter_overrides=[Parameter("port", value="/nowhere")])
+    recorder = RecorderNode(
+        context=context, parameter_overrides=[Parameter("output", value=str(tmp_path / "bag"))]
+    )
+    try:
+        for node, names in (
+            (driver, params.GX2_PARAMETERS),
+            (recorder, params.RECORDER_PARAMETERS),
+        ):
+            declared = set(node.list_parameters([], 0).names) - params.ROS_PARAMETERS
+            assert declared == set(names), node.get_name()
+    finally:
+        recorder.close()
+        recorder.destroy_node()
         driver.destroy_node()
 
 

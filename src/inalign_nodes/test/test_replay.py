@@ -186,6 +186,45 @@ def test_bad_input_is_one_line_exit_1_and_no_output(
     assert not list(tmp_path.glob(".out.partial-*"))
 
 
+@pytest.mark.parametrize(
+    ("text", "section", "key", "closest"),
+    [
+        (
+            "alignment_nod:\n  ros__parameters:\n    latitude_deg: 52.5\n",
+            "alignment_nod",
+            "",
+            "alignment_node",
+        ),
+        (
+            "alignment_node:\n  ros__parameters:\n    latitude_dge: 52.5\n",
+            "alignment_node",
+            "latitude_dge",
+            "latitude_deg",
+        ),
+        ("/**:\n  ros__parameters:\n    min_static: 5.0\n", "/**", "min_static", "min_static_s"),
+    ],
+    ids=["section", "key", "wildcard key"],
+)
+def test_a_misspelt_section_or_key_is_one_line_exit_1_and_no_output(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    text: str,
+    section: str,
+    key: str,
+    closest: str,
+) -> None:
+    sim = _sim(rest_s=12.0, swing_s=1.0)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    path = tmp_path / "params.yaml"
+    path.write_text(text)
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(path))
+    assert code == 1
+    (line,) = err.strip().splitlines()
+    assert line.startswith(f"inalign replay: {path}: {section}: ")
+    assert key in line and f"did you mean {closest}?" in line
+    assert not (tmp_path / "out").exists()
+
+
 def test_existing_output_is_not_overwritten_without_asking(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
