@@ -74,33 +74,55 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.set_defaults(run=run)
 
 
-class Progress:
-    """A one-line progress bar on a terminal (nothing when stderr is not one)."""
+def refuse_existing_output(path: Path, overwrite: bool) -> None:
+    """Stop before any work when OUT exists and ``--overwrite`` was not given, saying so."""
+    if path.exists() and not overwrite:
+        raise CliError(
+            f"{path} exists already: choose another output, or add --overwrite to replace it"
+        )
 
-    def __init__(self, total_s: float, stream: TextIO | None = None) -> None:
-        self.total_s = max(total_s, 1e-9)
+
+class Progress:
+    """A one-line progress bar on a terminal (nothing when stderr is not one).
+
+    The fraction is that of the stamps read, from the first one. ``finish`` draws 100 % (the
+    whole bag is read) and ends the line; ``close`` only ends it (before an error message).
+    """
+
+    def __init__(self, stream: TextIO | None = None) -> None:
+        self.total_s = 0.0
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = self.stream.isatty()
         self._shown = -1.0
         self._start: float | None = None
 
-    def update(self, stamp_s: float) -> None:
-        if not self.enabled:
+    def update(self, stamps: FloatArray) -> None:
+        """The stamps of the block just read."""
+        if not self.enabled or stamps.size == 0:
             return
         if self._start is None:
-            self._start = stamp_s
-        fraction = min(1.0, max(0.0, (stamp_s - self._start) / self.total_s))
-        if fraction - self._shown < 0.01 and fraction < 1.0:
-            return
+            self._start = float(stamps[0])
+        fraction = (float(stamps[-1]) - self._start) / max(self.total_s, 1e-9)
+        fraction = min(1.0, max(0.0, fraction))
+        if fraction - self._shown >= 0.01 or (fraction == 1.0 and self._shown < 1.0):
+            self._draw(fraction)
+
+    def finish(self) -> None:
+        if self.enabled and self._shown < 1.0:
+            self._draw(1.0)
+        self.close()
+
+    def close(self) -> None:
+        if self.enabled and self._shown >= 0.0:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._shown = -1.0
+
+    def _draw(self, fraction: float) -> None:
         self._shown = fraction
         filled = int(fraction * 30)
         self.stream.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {fraction * 100:5.1f} %")
         self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
 
 
 class Replay:
@@ -113,6 +135,8 @@ class Replay:
         nav = params.node_values(nodes, params.STRAPDOWN_NODE, params.STRAPDOWN_PARAMS, where)
         if args.mode:
             align["mode"] = nav["mode"] = args.mode
+        # alignment.json records them: the report draws the result against its priors.
+        self.alignment_parameters = align
         self.mode: str = align["mode"]
         self.noise_align = params.noise_model(align)
         self.noise_nav = params.noise_model(nav)
@@ -239,7 +263,7 @@ class Replay:
             while (item := ahead.popleft().result()) is not None:
                 ahead.append(reading.submit(read))
                 block, self.frame_id = item
-                progress.update(float(block.stamps[-1]))
+                progress.update(block.stamps)
                 job = self.process(block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t)
                 if job is not None:
                     written.append(writing.submit(self.write, writer, job))
@@ -323,20 +347,23 @@ def run(args: argparse.Namespace) -> int:
     # A long bag switches to the compiled code for the run (below); the caller's choice
     # comes back after it (the replay may run inside a longer-lived process).
     mode = strapdown.loop_mode()
+    progress = Progress()
     try:
-        return _run(args)
+        return _run(args, progress)
     finally:
+        progress.close()
         strapdown.use_compiled(mode)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, progress: Progress) -> int:
+    refuse_existing_output(args.output, args.overwrite)
     replay = Replay(args)
     started = time.perf_counter()
     trace = FilterTrace()
     with ImuBagReader(
         args.bag, imu_topic=args.imu_topic, mag_topic=args.mag_topic, block_size=ALIGNMENT_BLOCK
     ) as reader:
-        progress = Progress(reader.duration_s)
+        progress.total_s = reader.duration_s
         if strapdown.compiled_pays_off(reader.imu_message_count):
             # A long bag: the compiled strapdown, filter epochs and outputs from the start
             # (a Navigator keeps the code it was made with).
@@ -349,7 +376,7 @@ def _run(args: argparse.Namespace) -> int:
                 blocks = reader.blocks()
                 for block in blocks:
                     replay.frame_id = replay.imu_frame(reader)
-                    progress.update(float(block.stamps[-1]))
+                    progress.update(block.stamps)
                     result = replay.aligner.add(
                         block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
                     )
@@ -367,8 +394,8 @@ def _run(args: argparse.Namespace) -> int:
                     replay.navigate_blocks(writer, reader, blocks, progress)
                 else:
                     for block in blocks:  # the rest is read for its counts (alignment.json)
-                        progress.update(float(block.stamps[-1]))
-                progress.close()
+                        progress.update(block.stamps)
+                progress.finish()
                 if reader.counts.imu == 0:
                     raise CliError(f"{args.bag}: topic {args.imu_topic} has no messages")
             if result.bad_input:
@@ -395,6 +422,7 @@ def _run(args: argparse.Namespace) -> int:
                     "gaps": stats.gaps,
                     "odometry_messages": replay.odometry_messages,
                 }
+            document["parameters"] = replay.alignment_parameters
             text = json.dumps(document, indent=2, default=_json_default, allow_nan=False)
             (out_dir / "alignment.json").write_text(text + "\n")
             trace.save(out_dir / "filter.npz")

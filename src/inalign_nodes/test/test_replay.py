@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -232,7 +234,53 @@ def test_existing_output_is_not_overwritten_without_asking(
     sim = _sim(rest_s=12.0, swing_s=1.0)
     bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
     code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"))
-    assert code == 1 and "exists already" in err
+    assert code == 1
+    (line,) = err.strip().splitlines()
+    assert "out exists already" in line and "--overwrite" in line, line
+    assert not list((tmp_path / "out").iterdir())
+    code, _, _ = _replay(capsys, str(bag), "-o", str(tmp_path / "out"), "--overwrite")
+    assert code == 0 and (tmp_path / "out" / "alignment.json").is_file()
+
+
+class _Terminal(io.StringIO):
+    """stderr as a terminal: the replay draws its progress bar."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_progress_bar_ends_at_100_percent_and_its_line_before_an_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from inalign_nodes import bagio, replay
+
+    bag, params = _swing_bag(tmp_path)
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    code, out, _ = _replay(capsys, str(bag), "-o", str(tmp_path / "out"), "--params", params)
+    assert code == 0 and out.startswith("aligned: ")
+    frames = terminal.getvalue().split("\r")
+    assert len(frames) > 3, frames
+    assert frames[-1] == f"[{'#' * 30}] 100.0 %\n", frames[-3:]
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["parameters"]["min_static_s"] == 5.0, "the parameters the replay ran with"
+
+    blocks = bagio.ImuBagReader.blocks
+
+    def failing_blocks(self):  # type: ignore[no-untyped-def]
+        for count, block in enumerate(blocks(self)):
+            if count == 5:
+                raise bagio.BagError("bag: corrupt or truncated recording (test)")
+            yield block
+
+    monkeypatch.setattr(bagio.ImuBagReader, "blocks", failing_blocks)
+    monkeypatch.setattr(replay, "ALIGNMENT_BLOCK", 10)
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    code, _, _ = _replay(capsys, str(bag), "-o", str(tmp_path / "failed"), "--params", params)
+    assert code == 1
+    text = terminal.getvalue()
+    assert " %\ninalign replay: bag: corrupt" in text, text[-120:]
 
 
 def test_a_long_bag_runs_compiled_with_the_numbers_of_the_numpy_code(
