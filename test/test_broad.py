@@ -1,11 +1,11 @@
 """Real data: full-mode alignment on the three BROAD trials against their optical truth.
 
-The user's workflow: `inalign allan` on the first 30 s of rest of one trial gives the noise
-parameters of that IMU (a myon aktos-t, not a GX2), `inalign replay --params` aligns every
-trial with them. Roll and pitch at the end of the initial rest are compared with the optical
-truth, the gyro bias with the mean rate over the window. Data: Laidig, Caruso, Cereatti,
-Seel, "BROAD — A Benchmark for Robust Inertial Orientation Estimation", Data 6(7), 2021,
-doi:10.3390/data6070072 (CC BY 4.0).
+The user's workflow: `inalign allan --latitude` on the first 30 s of rest of one trial gives
+the noise parameters of that IMU (a myon aktos-t, not a GX2) and the site, `inalign replay
+--params` aligns every trial with that file as it was written. Roll and pitch at the end of
+the initial rest are compared with the optical truth, the gyro bias with the mean rate over
+the window. Data: Laidig, Caruso, Cereatti, Seel, "BROAD — A Benchmark for Robust Inertial
+Orientation Estimation", Data 6(7), 2021, doi:10.3390/data6070072 (CC BY 4.0).
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 from support import shared_data
 
 from inalign_core.rotation import quat_conjugate, quat_from_xyzw, quat_multiply, quat_to_rotvec
@@ -34,13 +33,9 @@ BERLIN_LATITUDE_DEG = 52.5
 def params(tmp_path_factory: pytest.TempPathFactory) -> Path:
     bag = shared_data("real", "broad", TRIALS[0])
     out = tmp_path_factory.mktemp("allan") / "allan"
-    assert cli.main(["allan", str(bag), "-o", str(out), "--max-duration", "30"]) == 0
-    nodes = yaml.safe_load((out / "noise.yaml").read_text())
-    for node in nodes.values():
-        node["ros__parameters"]["latitude_deg"] = BERLIN_LATITUDE_DEG
-    path = out / "broad.yaml"
-    path.write_text(yaml.safe_dump(nodes))
-    return path
+    argv = ["allan", str(bag), "-o", str(out), "--max-duration", "30"]
+    assert cli.main([*argv, "--latitude", str(BERLIN_LATITUDE_DEG)]) == 0
+    return out / "noise.yaml"
 
 
 @pytest.mark.parametrize("trial", TRIALS)
@@ -52,6 +47,7 @@ def test_full_mode_levels_within_half_a_degree_and_finds_the_gyro_bias(
     assert cli.main(["replay", str(bag), "-o", str(out), "--params", str(params)]) == 0
     doc = json.loads((out / "alignment.json").read_text())
     assert doc["status"] == "aligned" and doc["mode"] == "full"
+    assert doc["parameters"]["latitude_deg"] == BERLIN_LATITUDE_DEG
     start, end = doc["static_window"]["start"], doc["static_window"]["end"]
     assert end - start > 20.0, doc["reason"]
     with ImuBagReader(bag) as reader:

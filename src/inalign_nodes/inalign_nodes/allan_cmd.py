@@ -4,10 +4,11 @@ The gyro and accelerometer of `/imu/data_raw` are streamed from the bag block by
 two preallocated arrays (6 floats a sample: one hour at 100 Hz is 17 MB), their overlapping
 Allan deviations fitted with :mod:`inalign_core.allan`, and three files written:
 
-* ``OUT/noise.yaml``: a ROS 2 parameter file with the noise parameters of both nodes
-  (:data:`inalign_nodes.params.NOISE_PARAMS`, conventional units). The turn-on bias sigmas
-  are not visible in one run and stay at the defaults; a correlation time the curve does not
-  show stays at its default too; YAML comments say which.
+* ``OUT/noise.yaml``: a ROS 2 parameter file whose `/**` section gives both filter nodes
+  the noise parameters (:data:`inalign_nodes.params.NOISE_PARAMS`, conventional units) and
+  the site (``--latitude``, ``--height``, or those of a ``--params`` file), so it loads as it
+  is. The turn-on bias sigmas are not visible in one run and stay at the defaults; a
+  correlation time the curve does not show stays at its default too; YAML comments say which.
 * ``OUT/allan.json``: every fitted value in conventional units, ``null`` where a fit has no
   value (rate random walk not reached, correlation time not visible), and the curves.
 * ``OUT/allan.png``: the curves with the fitted -1/2 and +1/2 lines and the floor.
@@ -43,6 +44,7 @@ from inalign_core.types import FloatArray
 from inalign_nodes import params
 from inalign_nodes.bagio import ImuBagReader
 from inalign_nodes.cli import CliError, output_path
+from inalign_nodes.replay import refuse_existing_output
 
 # Shorter records give an Allan curve that ends before most MEMS bias floors.
 RECOMMENDED_S = 600.0
@@ -71,6 +73,19 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT")
     p.add_argument("--topic", default="/imu/data_raw", metavar="TOPIC", help="sensor_msgs/Imu")
     p.add_argument("--max-duration", type=float, metavar="S", help="use only the first S seconds")
+    p.add_argument(
+        "--latitude", type=float, metavar="DEG", help="site latitude, deg, for noise.yaml"
+    )
+    p.add_argument(
+        "--height", type=float, metavar="M", help="site ellipsoidal height, m, for noise.yaml"
+    )
+    p.add_argument(
+        "--params",
+        type=Path,
+        metavar="FILE",
+        help="the nodes' parameter file: its site (latitude, longitude, height, declination) "
+        "goes into noise.yaml; --latitude and --height replace its values",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     p.set_defaults(run=run)
 
@@ -255,7 +270,7 @@ def _yaml_float(value: float) -> str:
 
 
 def _spec(name: str) -> params.ParamSpec:
-    return next(s for s in params.NOISE_PARAMS if s.name == name)
+    return next(s for s in params.ALIGNMENT_PARAMS if s.name == name)
 
 
 def _in_range(spec: params.ParamSpec, value: float) -> bool:
@@ -322,16 +337,66 @@ def noise_values(
     return values, notes
 
 
-def noise_yaml(values: dict[str, list[float]], notes: dict[str, str], header: list[str]) -> str:
-    """The parameter file text: both nodes, the same noise values, comments for defaults."""
+SITE_PARAMS = ("latitude_deg", "longitude_deg", "height_m", "declination_deg")
+
+
+def site_values(args: argparse.Namespace) -> dict[str, float]:
+    """The site for noise.yaml: what a ``--params`` file sets, then ``--latitude``, ``--height``.
+
+    Both filter nodes get the one site written; a file that gives them different ones is
+    refused rather than settled here.
+    """
+    site: dict[str, float] = {}
+    if args.params is not None:
+        nodes = params.load_parameter_file(args.params)
+        align = params.node_values(
+            nodes, params.ALIGNMENT_NODE, params.ALIGNMENT_PARAMS, str(args.params)
+        )
+        nav = params.node_values(
+            nodes, params.STRAPDOWN_NODE, params.STRAPDOWN_PARAMS, str(args.params)
+        )
+        for name in SITE_PARAMS:
+            if align[name] != nav[name]:
+                raise CliError(
+                    f"{args.params}: {name} is {align[name]} for {params.ALIGNMENT_NODE} but "
+                    f"{nav[name]} for {params.STRAPDOWN_NODE}; the two need the same site"
+                )
+            if any(
+                name in nodes.get(n, {}) for n in (params.ALIGNMENT_NODE, params.STRAPDOWN_NODE)
+            ):
+                site[name] = align[name]
+    for name, option, value in (
+        ("latitude_deg", "--latitude", args.latitude),
+        ("height_m", "--height", args.height),
+    ):
+        if value is not None:
+            site[name] = params.check_value(_spec(name), value, option)
+    return site
+
+
+def noise_yaml(
+    values: dict[str, list[float]],
+    notes: dict[str, str],
+    header: list[str],
+    site: dict[str, float],
+) -> str:
+    """The parameter file text: one `/**` section with the site and the noise values, and
+    comments for the values left at their defaults."""
     lines = [f"# {line}" for line in header]
-    for node in (params.ALIGNMENT_NODE, params.STRAPDOWN_NODE):
-        lines += [f"{node}:", "  ros__parameters:"]
-        for spec in params.NOISE_PARAMS:
-            if spec.name in notes:
-                lines.append(f"    # {spec.name}: {notes[spec.name]}")
-            numbers = ", ".join(_yaml_float(v) for v in values[spec.name])
-            lines.append(f"    {spec.name}: [{numbers}]  # {spec.description}")
+    lines += ["/**:", "  ros__parameters:"]
+    if not site:
+        defaults = ", ".join(f"{n} {_spec(n).default}" for n in SITE_PARAMS)
+        lines.append(
+            "    # no site given (inalign allan --latitude, --height or --params): the nodes "
+            f"take their defaults, {defaults}"
+        )
+    for name, value in site.items():
+        lines.append(f"    {name}: {_yaml_float(value)}  # {_spec(name).description}")
+    for spec in params.NOISE_PARAMS:
+        if spec.name in notes:
+            lines.append(f"    # {spec.name}: {notes[spec.name]}")
+        numbers = ", ".join(_yaml_float(v) for v in values[spec.name])
+        lines.append(f"    {spec.name}: [{numbers}]  # {spec.description}")
     return "\n".join(lines) + "\n"
 
 
@@ -357,6 +422,7 @@ def plot(
     colours = ("tab:red", "tab:green", "tab:blue")
     for ax, curve, fit, scale, name, ylabel in panels:
         tau = curve.tau_s
+        rate_random_walk = False
         for a, colour in enumerate(colours):
             ax.loglog(tau, curve.adev[:, a] * scale, "o-", ms=3, color=colour, label="xyz"[a])
             white = fit.white_noise[a] * scale / np.sqrt(tau)
@@ -367,7 +433,12 @@ def plot(
             k = fit.rate_random_walk[a]
             if math.isfinite(float(k)):
                 ax.loglog(tau, k * scale * np.sqrt(tau / 3.0), "-.", color=colour, lw=0.8)
-        ax.set_title(f"{name}: -1/2 line (--), floor 0.664 B (:), +1/2 line (-.)")
+                rate_random_walk = True
+        # The +1/2 line (rate random walk) is drawn only where the curve reaches it.
+        lines = "-1/2 line (--), floor 0.664 B (:)" + (
+            ", +1/2 line (-.)" if rate_random_walk else ""
+        )
+        ax.set_title(f"{name}: {lines}")
         ax.set_xlabel("cluster time tau, s")
         ax.set_ylabel(ylabel)
         ax.grid(True, which="both", alpha=0.3)
@@ -388,6 +459,8 @@ def warn(message: str) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.max_duration is not None and not args.max_duration > 0.0:
         raise CliError(f"--max-duration must be positive, got {args.max_duration}")
+    refuse_existing_output(args.output, args.overwrite)
+    site = site_values(args)
     record = read_record(args.bag, args.topic, args.max_duration)
     rate_hz = sample_rate_hz(record.stamps)
     for line in check_record(record, rate_hz):
@@ -419,7 +492,7 @@ def run(args: argparse.Namespace) -> int:
     ]
     with output_path(args.output, overwrite=args.overwrite) as out_dir:
         out_dir.mkdir()
-        (out_dir / "noise.yaml").write_text(noise_yaml(values, notes, header))
+        (out_dir / "noise.yaml").write_text(noise_yaml(values, notes, header, site))
         text = json.dumps(document, indent=2, allow_nan=False)
         (out_dir / "allan.json").write_text(text + "\n")
         plot(

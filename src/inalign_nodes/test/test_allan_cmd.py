@@ -114,19 +114,122 @@ def test_values_the_curve_does_not_show_keep_the_default_and_say_so(
                 assert written[axis] == pytest.approx(tau[axis], rel=1e-5)
 
 
-def test_noise_yaml_holds_doubles_for_the_ros_parameter_parser(
+def test_noise_yaml_loads_into_a_node_started_with_it(
     static_run: tuple[Path, Path, str],
 ) -> None:
-    rclpy_parameter = pytest.importorskip("rclpy.parameter", reason="rclpy is not installed")
-    from rcl_interfaces.msg import ParameterType
+    rclpy = pytest.importorskip("rclpy", reason="rclpy is not installed")
+    from rclpy.context import Context
+
+    from inalign_nodes.strapdown_node import StrapdownNode
 
     _, out, _ = static_run
-    parsed = rclpy_parameter.parameter_dict_from_yaml_file(
-        str(out / "noise.yaml"), target_nodes=[params.STRAPDOWN_NODE]
+    text = (out / "noise.yaml").read_text()
+    assert text.endswith("\n")
+    written = params.load_parameter_file(out / "noise.yaml")[params.STRAPDOWN_NODE]
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        # The `/**` section reaches the node; rclpy refuses an integer for a double.
+        node = StrapdownNode(
+            context=context, cli_args=["--ros-args", "--params-file", str(out / "noise.yaml")]
+        )
+        try:
+            for spec in params.NOISE_PARAMS:
+                assert list(node.get_parameter(spec.name).value) == written[spec.name]
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.fixture(scope="module")
+def short_rest(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A minute at rest: too short for the rate random walk (no +1/2 line)."""
+    bag = tmp_path_factory.mktemp("rest") / "rest"
+    _simulate(bag, "static", "--duration", "60", "--seed", "5")
+    return bag
+
+
+def test_the_site_given_goes_into_the_wildcard_section_for_both_nodes(
+    short_rest: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    argv = ["allan", str(short_rest), "-o", str(out), "--latitude", "52.5", "--height", "34"]
+    assert cli.main(argv) == 0
+    sections = yaml.safe_load((out / "noise.yaml").read_text())
+    assert list(sections) == ["/**"]
+    nodes = params.load_parameter_file(out / "noise.yaml")
+    for node in (params.ALIGNMENT_NODE, params.STRAPDOWN_NODE):
+        assert (nodes[node]["latitude_deg"], nodes[node]["height_m"]) == (52.5, 34.0)
+
+
+def test_the_site_of_a_parameter_file_is_copied_and_an_option_replaces_it(
+    short_rest: Path, tmp_path: Path
+) -> None:
+    given = tmp_path / "site.yaml"
+    given.write_text(
+        "/**:\n  ros__parameters:\n    latitude_deg: 52.5\n    declination_deg: 4.0\n"
+        "    mode: paper\n"
     )
-    assert {s.name for s in params.NOISE_PARAMS} <= set(parsed)
-    for spec in params.NOISE_PARAMS:
-        assert parsed[spec.name].value.type == ParameterType.PARAMETER_DOUBLE_ARRAY
+    out = tmp_path / "out"
+    argv = ["allan", str(short_rest), "-o", str(out), "--params", str(given), "--height", "34"]
+    assert cli.main(argv) == 0
+    written = params.load_parameter_file(out / "noise.yaml")[params.ALIGNMENT_NODE]
+    assert written["latitude_deg"] == 52.5 and written["declination_deg"] == 4.0
+    assert written["height_m"] == 34.0
+    assert "mode" not in written, "only the site is copied"
+
+
+@pytest.mark.parametrize(
+    ("extra", "text", "expected"),
+    [
+        (["--latitude", "95"], None, "--latitude: latitude_deg = 95.0 is out of range"),
+        (
+            [],
+            "alignment_node:\n  ros__parameters:\n    latitude_deg: 52.5\n",
+            "latitude_deg is 52.5 for alignment_node but 45.0 for strapdown_node",
+        ),
+    ],
+    ids=["range", "two sites"],
+)
+def test_a_bad_site_exits_1_with_one_line_and_writes_nothing(
+    short_rest: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    extra: list[str],
+    text: str | None,
+    expected: str,
+) -> None:
+    if text is not None:
+        (tmp_path / "site.yaml").write_text(text)
+        extra = [*extra, "--params", str(tmp_path / "site.yaml")]
+    out = tmp_path / "out"
+    assert cli.main(["allan", str(short_rest), "-o", str(out), *extra]) == cli.EXIT_BAD_INPUT
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("inalign allan: ") and expected in line
+    assert not out.exists()
+
+
+def test_the_plot_titles_name_only_the_lines_drawn(
+    short_rest: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from matplotlib.figure import Figure
+
+    panels: list[tuple[str, int]] = []
+    savefig = Figure.savefig
+
+    def record(self: Figure, *args: Any, **kwargs: Any) -> None:
+        for ax in self.axes:
+            dash_dots = sum(line.get_linestyle() == "-." for line in ax.get_lines())
+            panels.append((ax.get_title(), dash_dots))
+        savefig(self, *args, **kwargs)
+
+    monkeypatch.setattr(Figure, "savefig", record)
+    assert cli.main(["allan", str(short_rest), "-o", str(tmp_path / "out")]) == 0
+    assert len(panels) == 2
+    assert any(lines == 0 for _, lines in panels), "a minute shows no rate random walk"
+    for title, lines in panels:
+        assert ("+1/2" in title) == (lines > 0), title
 
 
 def test_allan_json_has_the_documented_schema(static_run: tuple[Path, Path, str]) -> None:
@@ -191,12 +294,10 @@ def test_a_moving_short_recording_warns_but_is_still_analysed(
 
 
 def test_a_static_short_recording_is_not_called_moving(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    short_rest: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    bag = tmp_path / "rest"
-    _simulate(bag, "static", "--duration", "60", "--seed", "5")
     capsys.readouterr()
-    assert cli.main(["allan", str(bag), "-o", str(tmp_path / "out")]) == 0
+    assert cli.main(["allan", str(short_rest), "-o", str(tmp_path / "out")]) == 0
     err = capsys.readouterr().err
     assert "min long" in err and "static" not in err
 
@@ -223,3 +324,14 @@ def test_bad_input_exits_1_with_one_line_and_writes_nothing(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("inalign allan: ") and expected in err[0]
     assert not out.exists()
+
+
+def test_an_existing_output_is_refused_naming_overwrite(
+    short_rest: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "out").mkdir()
+    argv = ["allan", str(short_rest), "-o", str(tmp_path / "out")]
+    assert cli.main(argv) == cli.EXIT_BAD_INPUT
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "exists already" in line and "--overwrite" in line
+    assert cli.main([*argv, "--overwrite"]) == 0
