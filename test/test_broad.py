@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -60,3 +61,50 @@ def test_full_mode_levels_within_half_a_degree_and_finds_the_gyro_bias(
     rest_mean = np.concatenate(rates).mean(axis=0)
     bias = np.array(doc["gyro_bias_rad_s"])
     assert np.all(np.abs(bias - rest_mean) <= 0.05 * np.abs(rest_mean)), (bias, rest_mean)
+
+
+def test_the_report_of_fast_rotations_shows_no_euler_jumps(
+    params: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Trial 09 turns at up to 1000 deg/s through pitch near -90 deg: Euler angles jump by
+    # 360 deg and blow up there, the attitude error and yaw against the truth must not.
+    from inalign_nodes import report_cmd
+
+    bag = shared_data("real", "broad", TRIALS[1])
+    runs = []
+    for mode in ("coarse", "full"):
+        runs.append(tmp_path / mode)
+        argv = ["replay", str(bag), "-o", str(runs[-1]), "--params", str(params)]
+        assert cli.main([*argv, "--mode", mode]) == 0
+    figures: dict[str, Any] = {}
+    save = report_cmd._save
+
+    def keep(fig: Any, path: Path, *args: Any, **kwargs: Any) -> None:
+        save(fig, path, *args, **kwargs)
+        figures[path.name] = fig
+
+    monkeypatch.setattr(report_cmd, "_save", keep)
+    assert cli.main(["report", *map(str, runs), "-o", str(tmp_path / "report")]) == 0
+    yaw = {line.get_label(): line for line in figures["attitude.png"].axes[2].get_lines()}
+    truth = yaw["truth"]
+    for mode in ("coarse", "full"):
+        near = np.interp(yaw[mode].get_xdata(), truth.get_xdata(), truth.get_ydata())
+        assert np.all(np.abs(yaw[mode].get_ydata() - near) <= 180.0), mode
+    # The three plotted error components are the vector of the angle between estimate and
+    # truth, 2 acos |<q_est, q_true>| (an independent formula), at every plotted instant.
+    doc = json.loads((runs[0] / "alignment.json").read_text())
+    t_end = doc["static_window"]["end"]
+    parts = [
+        next(line for line in ax.get_lines() if line.get_label() == "coarse")
+        for ax in figures["errors.png"].axes[:3]
+    ]
+    t = parts[0].get_xdata() + t_end
+    error = np.column_stack([line.get_ydata() for line in parts])[t > t_end]
+    est = report_cmd.read_topics(runs[0] / "bag", {"/imu/data": [3, 0, 1, 2]})["/imu/data"]
+    poses = report_cmd.read_topics(bag, {"/truth/pose": [6, 3, 4, 5]})["/truth/pose"]
+    q_est = est[1][np.searchsorted(est[0], t[t > t_end])]
+    q_true = poses[1][np.searchsorted(poses[0], t[t > t_end])]
+    dot = np.clip(np.abs(np.sum(q_est * q_true, axis=1)), 0.0, 1.0)
+    angle = np.degrees(2.0 * np.arccos(dot))
+    assert error.shape[0] > 10_000
+    np.testing.assert_allclose(np.linalg.norm(error, axis=1), angle, atol=1e-3)

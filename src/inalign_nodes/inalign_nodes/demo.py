@@ -66,6 +66,7 @@ import yaml
 
 from inalign_core.rotation import quat_from_xyzw, quat_to_euler, quat_to_xyzw
 from inalign_core.types import FloatArray
+from inalign_nodes import params
 
 SCENARIO = "static-pendulum"
 RATE_HZ = 100.0
@@ -843,8 +844,9 @@ def write_input_bag(
         writer.set_custom_data(TRUTH_KEY, json.dumps(metadata, allow_nan=False))
 
 
-def live_alignment_doc(live: LiveRun, input_bag: Path) -> dict[str, Any] | None:
-    """`alignment.json` of the live run, from alignment/result and the node's diagnostics."""
+def live_alignment_doc(live: LiveRun, input_bag: Path, params_file: Path) -> dict[str, Any] | None:
+    """`alignment.json` of the live run, from alignment/result, the node's diagnostics and
+    the parameters it was started with."""
     message = live.result
     if message is None:
         return None
@@ -879,6 +881,12 @@ def live_alignment_doc(live: LiveRun, input_bag: Path) -> dict[str, Any] | None:
         "rate_hz": float(diag["rate_hz"]) if _is_number(diag.get("rate_hz")) else None,
         "input": {"bag": os.path.relpath(input_bag, live.bag.parent), "imu_topic": "/imu/data_raw"},
         "source": "live graph: alignment/result, alignment_node diagnostics",
+        "parameters": params.node_values(
+            params.load_parameter_file(params_file),
+            params.ALIGNMENT_NODE,
+            params.ALIGNMENT_PARAMS,
+            str(params_file),
+        ),
     }
 
 
@@ -1039,7 +1047,7 @@ def run_demo(cfg: DemoConfig, stop: StopRequest) -> int:
             f"graph saw {seen_rest:.1f} s of the rest); {input_bag}: the recorded "
             "/imu/data_raw and /imu/mag with /truth/pose"
         )
-        live_doc = live_alignment_doc(live, input_bag)
+        live_doc = live_alignment_doc(live, input_bag, params_file)
         if live_doc is not None:
             (out / "live" / "alignment.json").write_text(json.dumps(live_doc, indent=2) + "\n")
         stop.check()

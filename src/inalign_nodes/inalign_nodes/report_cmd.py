@@ -28,20 +28,31 @@ import json
 import math
 import os
 import sys
+import textwrap
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import yaml
 
 from inalign_core import earth
 from inalign_core.imu import STANDARD_GRAVITY_M_S2
-from inalign_core.rotation import quat_from_xyzw, quat_rotate, quat_to_dcm, quat_to_euler
+from inalign_core.rotation import (
+    quat_conjugate,
+    quat_from_xyzw,
+    quat_multiply,
+    quat_rotate,
+    quat_to_dcm,
+    quat_to_euler,
+    quat_to_rotvec,
+)
 from inalign_core.types import FloatArray
-from inalign_nodes import cdr
+from inalign_nodes import cdr, params
 from inalign_nodes.bagio import TRUTH_KEY, BagError, ImuBagReader, open_bag
 from inalign_nodes.cli import CliError, output_path
+from inalign_nodes.replay import refuse_existing_output
 
 ODOMETRY_TOPIC = "/odometry/ins"
 IMU_DATA_TOPIC = "/imu/data"
@@ -49,7 +60,14 @@ TRUTH_TOPIC = "/truth/pose"
 # The table's position and velocity errors are read this long after the window end.
 CHECK_TIMES_S = (10.0, 20.0)
 FIGSIZE = (10.0, 6.0)
+# The alignment at a glance: the sigma bars above the bias estimates over the window.
+GLANCE_FIGSIZE = (10.0, 7.5)
 DPI = 100
+# Two runs whose positions agree this closely over the same stamps are the same navigation
+# (the live graph and the replay of the samples it took), m.
+COINCIDE_M = 1e-3
+# Legend entries that are references, not runs: listed after the runs.
+_REFERENCE_LABELS = frozenset({"truth", "floor the window allows", "turn-on prior"})
 _PLOT_POINTS = 20_000
 _DEG_H = math.degrees(1.0) * 3600.0
 _MG = 1e3 / STANDARD_GRAVITY_M_S2
@@ -337,6 +355,13 @@ class Replay:
     att_q_enu_flu: FloatArray = field(default_factory=lambda: np.zeros((0, 4)))
     trace: dict[str, FloatArray] | None = None
     input: InputData | None = None
+    # The label of an earlier run whose navigation this one repeats (see mark_coincident).
+    coincides_with: str | None = None
+
+    @property
+    def live(self) -> bool:
+        """A live graph's run (its alignment.json made from alignment/result), not a replay."""
+        return str(self.doc.get("source", "")).startswith("live graph")
 
     @property
     def mode(self) -> str:
@@ -494,14 +519,97 @@ def _stride(n: int) -> int:
     return max(1, n // _PLOT_POINTS)
 
 
-def _save(fig: Any, path: Path) -> None:
-    fig.tight_layout()
+def _save(fig: Any, path: Path, top: float = 1.0) -> None:
+    """Save at the report's resolution; ``top``: the fraction above it kept for a figure
+    legend (tight_layout leaves those out)."""
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, top))
     fig.savefig(path, dpi=DPI)
     _pyplot().close(fig)
 
 
+def _legend(ax: Any, **kwargs: Any) -> None:
+    """A legend, if the axes have anything labelled (matplotlib warns otherwise)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**{"loc": "best", "fontsize": 8, **kwargs})
+
+
+def _figure_legend(fig: Any, axes: Any) -> float:
+    """One legend for the whole figure, under its title where it hides no data: each label
+    once, from all ``axes``, the runs first. Returns the height fraction left for the axes
+    (for :func:`_save`)."""
+    handles: dict[str, Any] = {}
+    for ax in np.ravel(axes):
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, handle)
+    if not handles:
+        return 0.97
+    labels = sorted(handles, key=lambda label: label in _REFERENCE_LABELS)
+    columns = min(len(labels), 5)
+    rows = -(-len(labels) // columns)
+    # Title and legend rows in figure fractions (fonts in points, 72 to the inch).
+    inch = float(fig.get_figheight()) * 72.0
+    title, row = 20.0 / inch, 13.0 / inch
+    fig.legend(
+        [handles[label] for label in labels],
+        labels,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 1.0 - title),
+        ncol=columns,
+        fontsize=8,
+        frameon=False,
+    )
+    # tight_layout keeps the title's height free below the top given it: the legend rows only.
+    return 1.0 - rows * row
+
+
+def _style(k: int, replay: Replay) -> dict[str, Any]:
+    """Line style of replay k: its colour; dashed on top when it coincides with an earlier
+    one (the live graph and the replay of its samples), so both stay visible."""
+    style: dict[str, Any] = {"color": _COLOURS[k % len(_COLOURS)], "lw": 1.0}
+    if replay.coincides_with is None:
+        style["label"] = replay.label
+    else:
+        style.update(ls=(0, (3, 3)), lw=1.6, zorder=3)
+        style["label"] = f"{replay.label} (coincides with {replay.coincides_with})"
+    return style
+
+
+def coincidence(a: Replay, b: Replay) -> float | None:
+    """The largest position difference (m) between two runs whose navigation is the same
+    (same mode and window, the same odometry stamps for the most part, positions within
+    :data:`COINCIDE_M`), else None."""
+    if a.mode != b.mode or not (a.aligned and b.aligned) or a.window is None or b.window is None:
+        return None
+    if abs(a.window[1] - b.window[1]) > 1e-6 or a.nav_stamps.size == 0 or b.nav_stamps.size == 0:
+        return None
+    _, ia, ib = np.intersect1d(a.nav_stamps, b.nav_stamps, return_indices=True)
+    if ia.size < 0.9 * min(a.nav_stamps.size, b.nav_stamps.size):
+        return None
+    difference = float(np.max(np.abs(a.nav_pos_enu_m[ia] - b.nav_pos_enu_m[ib])))
+    return difference if difference <= COINCIDE_M else None
+
+
+def mark_coincident(replays: list[Replay]) -> list[str]:
+    """Mark each run that coincides with an earlier one; a note for each."""
+    notes = []
+    for k, replay in enumerate(replays):
+        for earlier in replays[:k]:
+            if earlier.coincides_with is not None:
+                continue
+            difference = coincidence(earlier, replay)
+            if difference is not None:
+                replay.coincides_with = earlier.label
+                notes.append(
+                    f"{replay.label} coincides with {earlier.label} (positions within "
+                    f"{difference:.1g} m): drawn dashed on top of it"
+                )
+                break
+    return notes
+
+
 def figure_imu(path: Path, data: InputData, replays: list[Replay]) -> None:
-    """Raw gyro and accelerometer of an input bag, the static windows shaded."""
+    """Raw gyro and accelerometer of an input bag, the static windows shaded; the legends
+    beside the axes, where they hide no data."""
     plt = _pyplot()
     fig, axes = plt.subplots(2, 1, figsize=FIGSIZE, sharex=True)
     t0 = float(data.stamps[0]) if data.stamps.size else 0.0
@@ -510,55 +618,63 @@ def figure_imu(path: Path, data: InputData, replays: list[Replay]) -> None:
     for a, name in enumerate("xyz"):
         axes[0].plot(t, np.degrees(data.gyro_rad_s[::s, a]), lw=0.6, label=name)
         axes[1].plot(t, data.accel_m_s2[::s, a], lw=0.6, label=name)
+    # Runs whose windows agree to a millisecond share one shading.
     windows: dict[tuple[float, float], list[str]] = {}
     for replay in replays:
         if replay.window is not None:
-            windows.setdefault(replay.window, []).append(replay.label)
+            key = (round(replay.window[0], 3), round(replay.window[1], 3))
+            windows.setdefault(key, []).append(replay.label)
     for (start, end), labels in windows.items():
+        label = textwrap.fill(f"static window: {', '.join(labels)}", 24)
         for ax in axes:
-            ax.axvspan(
-                start - t0,
-                end - t0,
-                color="grey",
-                alpha=0.15,
-                label=f"static window ({', '.join(labels)})" if ax is axes[0] else None,
-            )
+            ax.axvspan(start - t0, end - t0, color="grey", alpha=0.15, label=label)
     axes[0].set_ylabel("gyro, deg/s")
     axes[1].set_ylabel("accelerometer, m/s²")
     axes[1].set_xlabel(f"time from the first sample ({t0:.3f} s), s")
     axes[0].set_title(f"raw IMU of {data.path.name}")
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8, ncol=2)
+        _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     _save(fig, path)
 
 
-def figure_bias(path: Path, replays: list[Replay]) -> bool:
-    """The filter's bias estimates ±σ over the static window, the truth dashed."""
-    traced = [r for r in replays if r.trace is not None and r.trace["stamp_s"].size > 0]
-    if not traced:
-        return False
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 3, figsize=FIGSIZE, sharex=True)
-    rows = (
-        ("gyro_bias_rad_s", "gyro_bias_stddev_rad_s", _DEG_H, "gyro bias {}, deg/h"),
-        ("accel_bias_m_s2", "accel_bias_stddev_m_s2", _MG, "accel bias {}, mg"),
-    )
+_BIAS_ROWS = (
+    ("gyro_bias_rad_s", "gyro_bias_stddev_rad_s", _DEG_H, "gyro bias {}, deg/h"),
+    ("accel_bias_m_s2", "accel_bias_stddev_m_s2", _MG, "accel bias {}, mg"),
+)
+
+
+def _traced(replays: list[Replay]) -> list[int]:
+    """Indices of the runs with a filter trace over their window."""
+    return [
+        k
+        for k, r in enumerate(replays)
+        if r.trace is not None and r.trace["stamp_s"].size > 0 and r.window is not None
+    ]
+
+
+def _draw_bias_traces(axes: Any, replays: list[Replay], chosen: list[int]) -> None:
+    """Bias estimates ±σ of the chosen runs over their windows on a 2 x 3 grid (gyro, accel
+    by axis), the true bias dashed where the input has one."""
     truth_drawn: set[tuple[str, float]] = set()
-    for k, replay in enumerate(replays):
-        if replay.trace is None or replay.trace["stamp_s"].size == 0 or replay.window is None:
-            continue
-        colour = _COLOURS[k % len(_COLOURS)]
+    for k in chosen:
+        replay = replays[k]
+        assert replay.trace is not None and replay.window is not None
+        style = _style(k, replay)
         t0 = replay.window[0]
         t = replay.trace["stamp_s"] - t0
-        for i, (key, sd_key, scale, ylabel) in enumerate(rows):
+        for i, (key, sd_key, scale, ylabel) in enumerate(_BIAS_ROWS):
             value = replay.trace[key] * scale
             sd = replay.trace[sd_key] * scale
             for a in range(3):
                 ax = axes[i, a]
-                ax.plot(t, value[:, a], color=colour, label=replay.label)
+                ax.plot(t, value[:, a], **style)
                 ax.fill_between(
-                    t, value[:, a] - sd[:, a], value[:, a] + sd[:, a], color=colour, alpha=0.2
+                    t,
+                    value[:, a] - sd[:, a],
+                    value[:, a] + sd[:, a],
+                    color=style["color"],
+                    alpha=0.2,
                 )
                 ax.set_ylabel(ylabel.format("xyz"[a]))
         data = replay.input
@@ -570,9 +686,18 @@ def figure_bias(path: Path, replays: list[Replay]) -> bool:
         ax.set_xlabel("time from the window start, s")
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)
-    axes[0, 0].legend(loc="best", fontsize=8)
+
+
+def figure_bias(path: Path, replays: list[Replay]) -> bool:
+    """The filter's bias estimates ±σ over the static window, the truth dashed."""
+    chosen = _traced(replays)
+    if not chosen:
+        return False
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 3, figsize=FIGSIZE, sharex=True)
+    _draw_bias_traces(axes, replays, chosen)
     fig.suptitle("fine-alignment filter: bias estimate ±1σ during the static window")
-    _save(fig, path)
+    _save(fig, path, top=_figure_legend(fig, axes))
     return True
 
 
@@ -596,8 +721,148 @@ def _draw_bias_truth(axes: Any, data: InputData, replay: Replay, t0: float) -> N
             axes[i, a].axhline(values[a] * scale, color="k", ls="--", lw=1.0, label="truth")
 
 
+def alignment_parameters(replay: Replay) -> tuple[dict[str, Any], bool]:
+    """The alignment node's parameters a run used (alignment.json), or the defaults; and
+    whether they were recorded."""
+    given = replay.doc.get("parameters")
+    defaults = {s.name: s.default for s in params.ALIGNMENT_PARAMS}
+    if isinstance(given, dict):
+        return {**defaults, **given}, True
+    return defaults, False
+
+
+@dataclass(frozen=True)
+class GlanceRow:
+    """σ of one group of states of one run at the window end, and the reference for each:
+    what the window allows at best (attitude) or the turn-on prior (biases)."""
+
+    sigma: FloatArray  # (3,)
+    reference: FloatArray  # (3,), NaN where there is none
+
+
+def glance_rows(replay: Replay) -> dict[str, GlanceRow] | None:
+    """Attitude σ (deg, about E, N, U), gyro bias σ (deg/h), accel bias σ (mg) of an aligned
+    run at the window end against their references; None without the numbers.
+
+    At rest a horizontal accelerometer bias is a tilt: the tilt about east cannot be known
+    better than the north bias over g (north about east likewise), and both biases keep
+    their prior. The heading cannot be better than the magnetic reference itself.
+    """
+    doc = replay.doc
+    attitude = doc.get("attitude") or {}
+    keys = ("gyro_bias_stddev_rad_s", "accel_bias_stddev_m_s2")
+    if (
+        not replay.aligned
+        or attitude.get("stddev_deg") is None
+        or any(doc.get(k) is None for k in keys)
+    ):
+        return None
+    values, _ = alignment_parameters(replay)
+    accel_prior = np.asarray(values["accel_bias_sigma_mg"], float) / _MG
+    q = quat_from_xyzw(np.asarray(attitude["quaternion_xyzw"], float))
+    c_enu_flu = quat_to_dcm(q)
+    cov_enu = c_enu_flu @ np.diag(accel_prior**2) @ c_enu_flu.T
+    level = np.sqrt(np.diag(cov_enu))[[1, 0]] / STANDARD_GRAVITY_M_S2
+    heading = math.radians(values["mag_heading_bias_sigma_deg"]) if values["use_mag"] else math.nan
+    return {
+        "attitude": GlanceRow(
+            np.asarray(attitude["stddev_deg"], float), np.degrees([*level, heading])
+        ),
+        "gyro": GlanceRow(
+            np.asarray(doc["gyro_bias_stddev_rad_s"], float) * _DEG_H,
+            np.asarray(values["gyro_bias_sigma_deg_s"], float) * 3600.0,
+        ),
+        "accel": GlanceRow(
+            np.asarray(doc["accel_bias_stddev_m_s2"], float) * _MG, accel_prior * _MG
+        ),
+    }
+
+
+_GLANCE_PANELS = (
+    (
+        "attitude",
+        ("tilt about E", "tilt about N", "heading (about U)"),
+        "attitude σ, deg",
+        "floor the window allows",
+    ),
+    ("gyro", ("x", "y", "z"), "gyro bias σ, deg/h", "turn-on prior"),
+    ("accel", ("x", "y", "z"), "accel bias σ, mg", "turn-on prior"),
+)
+
+
+def figure_alignment(path: Path, replays: list[Replay]) -> bool:
+    """The alignment at a glance: each run's σ per state at the window end (bars, log scale)
+    against the floor the window allows or the prior, and the bias estimates ±σ over the
+    window of the fine alignment (the full mode's, if there is one)."""
+    rows = {k: glance_rows(r) for k, r in enumerate(replays) if r.coincides_with is None}
+    shown = {k: row for k, row in rows.items() if row is not None}
+    traced = [k for k in _traced(replays) if replays[k].coincides_with is None]
+    if not shown:
+        return False
+    plt = _pyplot()
+    from matplotlib import ticker
+
+    fig = plt.figure(figsize=GLANCE_FIGSIZE)
+    grid = fig.add_gridspec(3 if traced else 1, 3, height_ratios=[1.3, 1, 1] if traced else [1])
+    height = 0.8 / len(shown)
+    for j, (group, names, xlabel, reference_label) in enumerate(_GLANCE_PANELS):
+        ax = fig.add_subplot(grid[0, j])
+        drawn: list[float] = []
+        for n, (k, row) in enumerate(shown.items()):
+            sigma = row[group].sigma
+            y = np.arange(3) + (n - (len(shown) - 1) / 2.0) * height
+            colour = _COLOURS[k % len(_COLOURS)]
+            ax.barh(y, sigma, height=height * 0.9, color=colour, label=replays[k].label)
+            for value, at in zip(sigma, y, strict=True):
+                text = f"{value:.2g}" if value < 100.0 else f"{value:.0f}"
+                ax.text(value * 1.08, at, text, va="center", fontsize=6)
+            drawn += [float(v) for v in sigma]
+        reference = shown[next(iter(shown))][group].reference
+        states = np.flatnonzero(np.isfinite(reference))
+        if states.size:
+            ax.vlines(
+                reference[states],
+                states - 0.45,
+                states + 0.45,
+                color="k",
+                lw=2.5,
+                ls="-" if group == "attitude" else (0, (1, 1)),
+                label=reference_label,
+            )
+            drawn += [float(v) for v in reference[states]]
+        finite = [v for v in drawn if math.isfinite(v) and v > 0.0]
+        ax.set_xscale("log")
+        low, high = (min(finite) / 2.0, max(finite) * 4.0) if finite else (0.1, 10.0)
+        ax.set_xlim(low, high)
+        subs = (1.0, 2.0, 5.0) if high / low < 300.0 else (1.0,)
+        ax.xaxis.set_major_locator(ticker.LogLocator(subs=subs))
+        ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+        ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+        ax.set_yticks(range(3), names if group == "attitude" else [f"axis {x}" for x in names])
+        ax.invert_yaxis()
+        ax.set_xlabel(xlabel)
+        ax.grid(True, axis="x", which="major", alpha=0.3)
+    if traced:
+        chosen = next((k for k in traced if replays[k].mode == "full"), traced[-1])
+        axes = np.array([[fig.add_subplot(grid[1 + i, a]) for a in range(3)] for i in range(2)])
+        _draw_bias_traces(axes, replays, [chosen])
+        for ax in axes[0]:
+            ax.set_xlabel("")
+        replay = replays[chosen]
+        assert replay.window is not None
+        length = replay.window[1] - replay.window[0]
+        axes[0, 0].set_title(
+            f"{replay.label}: bias estimate ±1σ over the {length:.1f} s window",
+            loc="left",
+            fontsize=9,
+        )
+    fig.suptitle("alignment at a glance: σ at the window end against what the window allows")
+    _save(fig, path, top=_figure_legend(fig, fig.axes))
+    return True
+
+
 def _attitude_series(replay: Replay) -> tuple[FloatArray, FloatArray]:
-    """Stamps and roll, pitch, yaw (deg) from the window's filter and then the navigation."""
+    """Stamps and attitude ``q_enu_flu`` from the window's filter and then the navigation."""
     parts_t: list[FloatArray] = []
     parts_q: list[FloatArray] = []
     if replay.trace is not None and replay.trace["stamp_s"].size:
@@ -607,126 +872,201 @@ def _attitude_series(replay: Replay) -> tuple[FloatArray, FloatArray]:
         parts_t.append(replay.att_stamps)
         parts_q.append(replay.att_q_enu_flu)
     if not parts_t:
-        return np.zeros(0), np.zeros((0, 3))
-    return np.concatenate(parts_t), _rpy_deg(np.concatenate(parts_q))
+        return np.zeros(0), np.zeros((0, 4))
+    return np.concatenate(parts_t), np.concatenate(parts_q)
 
 
-def _for_each_truth(replays: list[Replay]) -> list[tuple[InputData, float]]:
-    """(input, window end) pairs with truth, each once."""
+def _for_each_truth(
+    replays: list[Replay], members: list[int] | None = None
+) -> list[tuple[InputData, float]]:
+    """(input, window end) pairs with truth, each once (of the runs `members`, or all)."""
     seen: dict[tuple[str, float], tuple[InputData, float]] = {}
-    for replay in replays:
+    for k, replay in enumerate(replays):
+        if members is not None and k not in members:
+            continue
         data, window = replay.input, replay.window
         if data is not None and data.has_truth and window is not None and replay.aligned:
             seen.setdefault((str(data.path), window[1]), (data, window[1]))
     return list(seen.values())
 
 
+def _truth_match(
+    truth_stamps: FloatArray, t: FloatArray
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
+    """The truth sample nearest to each stamp, and whether it is within half a truth period
+    (the optical truth loses samples where the markers are hidden)."""
+    if truth_stamps.size == 0:
+        return np.zeros(t.size, dtype=np.intp), np.zeros(t.size, dtype=bool)
+    step = float(np.median(np.diff(truth_stamps))) if truth_stamps.size > 1 else 0.0
+    right = np.clip(np.searchsorted(truth_stamps, t), 1, max(truth_stamps.size - 1, 1))
+    left = right - 1
+    if truth_stamps.size == 1:
+        idx = np.zeros(t.size, dtype=np.intp)
+    else:
+        idx = np.where(
+            np.abs(truth_stamps[left] - t) <= np.abs(truth_stamps[right] - t), left, right
+        )
+    ok = np.abs(truth_stamps[idx] - t) <= 0.5 * step + 1e-9
+    return idx, ok
+
+
+def _unwrapped_deg(angle_deg: FloatArray) -> FloatArray:
+    return np.asarray(np.degrees(np.unwrap(np.radians(angle_deg))), dtype=np.float64)
+
+
 def figure_attitude(path: Path, replays: list[Replay]) -> None:
+    """Roll, pitch and yaw through the window and the motion. Roll and yaw are continuous
+    (no ±180° jumps): the truth unwrapped, each run drawn within ±180° of it (of the first
+    run where there is no truth), so a run is as far from the truth as its error."""
     plt = _pyplot()
     fig, axes = plt.subplots(3, 1, figsize=FIGSIZE, sharex=True)
+    references: dict[str, tuple[FloatArray, FloatArray]] = {}
+    for data, t_end in _for_each_truth(replays):
+        s = _stride(data.truth_stamps.size)
+        t = data.truth_stamps[::s]
+        rpy = _rpy_deg(data.truth_q_enu_flu[::s])
+        for a in (0, 2):
+            rpy[:, a] = _unwrapped_deg(rpy[:, a])
+        references.setdefault(str(data.path), (t, rpy))
+        for a in range(3):
+            axes[a].plot(t - t_end, rpy[:, a], "k--", lw=0.8, label="truth", zorder=4)
+    first: tuple[FloatArray, FloatArray] | None = None
     for k, replay in enumerate(replays):
         if replay.window is None:
             continue
-        t, rpy = _attitude_series(replay)
+        t, q = _attitude_series(replay)
         if t.size == 0:
             continue
         s = _stride(t.size)
-        rpy[:, 2] = np.degrees(np.unwrap(np.radians(rpy[:, 2])))
+        t, rpy = t[::s], _rpy_deg(q[::s])
+        own = references.get(str(replay.input.path)) if replay.input is not None else None
+        reference = own if own is not None else first
+        for a in (0, 2):
+            if reference is None:
+                rpy[:, a] = _unwrapped_deg(rpy[:, a])
+            else:
+                near = np.interp(t, reference[0], reference[1][:, a])
+                rpy[:, a] = near + _wrap_deg(rpy[:, a] - near)
+        if first is None:
+            first = (t, rpy)
+        style = _style(k, replay)
         for a in range(3):
-            axes[a].plot(
-                t[::s] - replay.window[1],
-                rpy[::s, a],
-                color=_COLOURS[k % len(_COLOURS)],
-                lw=1.0,
-                label=replay.label,
-            )
-    for data, t_end in _for_each_truth(replays):
-        s = _stride(data.truth_stamps.size)
-        rpy = _rpy_deg(data.truth_q_enu_flu[::s])
-        rpy[:, 2] = np.degrees(np.unwrap(np.radians(rpy[:, 2])))
-        for a in range(3):
-            axes[a].plot(data.truth_stamps[::s] - t_end, rpy[:, a], "k--", lw=0.8, label="truth")
+            axes[a].plot(t - replay.window[1], rpy[:, a], **style)
     for a, name in enumerate(("roll", "pitch", "yaw (ENU)")):
         axes[a].set_ylabel(f"{name}, deg")
         axes[a].grid(True, alpha=0.3)
         axes[a].axvline(0.0, color="grey", lw=0.8)
-    axes[0].legend(loc="best", fontsize=8)
     axes[2].set_xlabel("time from the end of the static window, s (before 0: the filter)")
     fig.suptitle("attitude of the IMU through the static window and the motion")
-    _save(fig, path)
+    _save(fig, path, top=_figure_legend(fig, axes))
 
 
-def figure_navigation(path: Path, replays: list[Replay], what: str) -> None:
-    """Velocity or position (ENU) after the window, one line per replay, truth dashed."""
-    plt = _pyplot()
-    fig, axes = plt.subplots(3, 1, figsize=FIGSIZE, sharex=True)
-    unit = "m/s" if what == "velocity" else "m"
+def _mode_columns(replays: list[Replay]) -> list[tuple[str, list[int]]]:
+    """The runs with navigation output grouped by mode, in the order of their first run."""
+    columns: dict[str, list[int]] = {}
     for k, replay in enumerate(replays):
-        if replay.window is None or replay.nav_stamps.size == 0:
-            continue
-        values = replay.nav_vel_enu_m_s if what == "velocity" else replay.nav_pos_enu_m
-        s = _stride(replay.nav_stamps.size)
-        for a in range(3):
-            axes[a].plot(
-                replay.nav_stamps[::s] - replay.window[1],
-                values[::s, a],
-                color=_COLOURS[k % len(_COLOURS)],
-                lw=1.0,
-                label=replay.label,
-            )
-    for data, t_end in _for_each_truth(replays):
-        if what == "velocity":
-            truth: FloatArray | None = data.truth_vel_enu_m_s
-        else:
-            truth = _truth_relative_pos(data, t_end)
-        if truth is None:
-            continue
-        sel = data.truth_stamps >= t_end
-        for a in range(3):
-            axes[a].plot(
-                data.truth_stamps[sel] - t_end, truth[sel, a], "k--", lw=0.8, label="truth"
-            )
+        if replay.window is not None and replay.nav_stamps.size:
+            columns.setdefault(replay.mode, []).append(k)
+    return list(columns.items())
+
+
+def figure_navigation(path: Path, replays: list[Replay], what: str) -> bool:
+    """Velocity or position (ENU) after the window: a column per mode, each on its own
+    scale (coarse alone drifts kilometres where fine alignment drifts metres), truth dashed."""
+    columns = _mode_columns(replays)
+    if not columns:
+        return False
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, len(columns), figsize=FIGSIZE, sharex=True, squeeze=False)
+    unit = "m/s" if what == "velocity" else "m"
+    for j, (mode, members) in enumerate(columns):
+        for data, t_end in _for_each_truth(replays, members):
+            if what == "velocity":
+                truth: FloatArray | None = data.truth_vel_enu_m_s
+            else:
+                truth = _truth_relative_pos(data, t_end)
+            if truth is None:
+                continue
+            sel = data.truth_stamps >= t_end
+            for a in range(3):
+                axes[a, j].plot(
+                    data.truth_stamps[sel] - t_end,
+                    truth[sel, a],
+                    "k--",
+                    lw=0.8,
+                    label="truth",
+                    zorder=4,
+                )
+        for k in members:
+            replay = replays[k]
+            assert replay.window is not None
+            values = replay.nav_vel_enu_m_s if what == "velocity" else replay.nav_pos_enu_m
+            s = _stride(replay.nav_stamps.size)
+            style = _style(k, replay)
+            for a in range(3):
+                axes[a, j].plot(replay.nav_stamps[::s] - replay.window[1], values[::s, a], **style)
+        axes[0, j].set_title(f"mode {mode}", fontsize=10)
+        axes[2, j].set_xlabel("time from the window end, s")
     for a, name in enumerate(("east", "north", "up")):
-        axes[a].set_ylabel(f"{name}, {unit}")
-        axes[a].grid(True, alpha=0.3)
-    axes[0].legend(loc="best", fontsize=8)
-    axes[2].set_xlabel("time from the end of the static window, s")
+        axes[a, 0].set_ylabel(f"{name}, {unit}")
+    for ax in axes.flat:
+        ax.grid(True, alpha=0.3)
     origin = " (from where the unit stood at the window end)" if what == "position" else ""
-    fig.suptitle(f"{what} in ENU{origin}")
-    _save(fig, path)
+    fig.suptitle(f"{what} in ENU{origin}, each mode on its own scale")
+    _save(fig, path, top=_figure_legend(fig, axes))
+    return True
+
+
+def attitude_errors_deg(replay: Replay) -> tuple[FloatArray, FloatArray]:
+    """Stamps and the attitude error (deg) about E, N, U against the truth: the rotation
+    from the true attitude to the estimate, so never beyond 180° and free of the Euler
+    angles' jumps and of their blow-up near ±90° pitch."""
+    data = replay.input
+    t, q = _attitude_series(replay)
+    if data is None or not data.has_truth or t.size == 0:
+        return np.zeros(0), np.zeros((0, 3))
+    idx, ok = _truth_match(data.truth_stamps, t)
+    q_err = quat_multiply(q[ok], quat_conjugate(data.truth_q_enu_flu[idx[ok]]))
+    return t[ok], np.degrees(quat_to_rotvec(q_err))
 
 
 def figure_errors(path: Path, replays: list[Replay]) -> bool:
-    """Errors against the truth: attitude angles, speed error, horizontal and vertical."""
-    with_truth = [r for r in replays if r.input is not None and r.input.has_truth and r.aligned]
+    """Errors against the truth: attitude (rotation error about E, N, U), speed error and
+    horizontal and vertical position error on log scales (coarse and fine differ by
+    orders of magnitude)."""
+    with_truth = [
+        k for k, r in enumerate(replays) if r.input is not None and r.input.has_truth and r.aligned
+    ]
     if not with_truth:
         return False
     plt = _pyplot()
     fig, axes = plt.subplots(2, 3, figsize=FIGSIZE, sharex=True)
-    for k, replay in enumerate(replays):
+    for k in with_truth:
+        replay = replays[k]
         data, window = replay.input, replay.window
-        if replay not in with_truth or data is None or window is None:
+        if data is None or window is None:
             continue
-        colour = _COLOURS[k % len(_COLOURS)]
+        style = _style(k, replay)
         t_end = window[1]
-        t, rpy = _attitude_series(replay)
-        if t.size:
-            idx = np.clip(np.searchsorted(data.truth_stamps, t), 0, data.truth_stamps.size - 1)
-            err = _wrap_deg(rpy - _rpy_deg(data.truth_q_enu_flu[idx]))
-            for a in range(3):
-                axes[0, a].plot(t - t_end, err[:, a], color=colour, lw=1.0, label=replay.label)
+        t, err = attitude_errors_deg(replay)
+        for a in range(3):
+            axes[0, a].plot(t - t_end, err[:, a], **style)
         rel = _truth_relative_pos(data, t_end)
         if replay.nav_stamps.size and rel is not None:
-            t = replay.nav_stamps
-            idx = np.clip(np.searchsorted(data.truth_stamps, t), 0, data.truth_stamps.size - 1)
-            dv = replay.nav_vel_enu_m_s - data.truth_vel_enu_m_s[idx]
-            dp = replay.nav_pos_enu_m - rel[idx]
-            axes[1, 0].plot(t - t_end, np.linalg.norm(dv, axis=1), color=colour, lw=1.0)
-            axes[1, 1].plot(t - t_end, np.linalg.norm(dp[:, :2], axis=1), color=colour, lw=1.0)
-            axes[1, 2].plot(t - t_end, dp[:, 2], color=colour, lw=1.0)
+            idx, ok = _truth_match(data.truth_stamps, replay.nav_stamps)
+            t = replay.nav_stamps[ok] - t_end
+            dv = replay.nav_vel_enu_m_s[ok] - data.truth_vel_enu_m_s[idx[ok]]
+            dp = replay.nav_pos_enu_m[ok] - rel[idx[ok]]
+            axes[1, 0].plot(t, np.linalg.norm(dv, axis=1), **style)
+            axes[1, 1].plot(t, np.linalg.norm(dp[:, :2], axis=1), **style)
+            axes[1, 2].plot(t, np.abs(dp[:, 2]), **style)
     labels = (
-        ("roll error, deg", "pitch error, deg", "yaw error, deg"),
-        ("|velocity error|, m/s", "horizontal position error, m", "vertical position error, m"),
+        (
+            "attitude error about E, deg",
+            "attitude error about N, deg",
+            "attitude error about U, deg",
+        ),
+        ("|velocity error|, m/s", "horizontal position error, m", "|vertical position error|, m"),
     )
     for i in range(2):
         for a in range(3):
@@ -734,14 +1074,26 @@ def figure_errors(path: Path, replays: list[Replay]) -> bool:
             axes[i, a].grid(True, alpha=0.3)
             axes[i, a].axvline(0.0, color="grey", lw=0.8)
     for ax in axes[1]:
+        ax.set_yscale("log")
+        # The first samples after the window end are errors of micrometres: five decades
+        # below the largest error are enough.
+        low, high = ax.get_ylim()
+        ax.set_ylim(max(low, high * 1e-5), high)
         ax.set_xlabel("time from the window end, s")
-    axes[0, 0].legend(loc="best", fontsize=8)
     fig.suptitle("errors against the truth (/truth/pose)")
-    _save(fig, path)
+    _save(fig, path, top=_figure_legend(fig, axes))
     return True
 
 
 # ---------------------------------------------------------------------------------- page
+
+GLANCE_CAPTION = (
+    "the alignment at a glance: each run's σ at the end of the static window (bars, log "
+    "scale) against what the window allows: the tilt cannot be known better than the "
+    "horizontal accelerometer bias over g, nor the heading better than the magnetic "
+    "reference; the bias σ against their turn-on priors (how much the rest taught the "
+    "filter); below, the bias estimates ±1σ over the window"
+)
 
 
 def _fmt(value: Any, digits: int = 3) -> str:
@@ -833,7 +1185,7 @@ def page(
 <html lang="en"><head><meta charset="utf-8"><title>inalign report</title>
 <style>{style}</style></head>
 <body>
-<h1>inalign report: {len(replays)} replay(s)</h1>
+<h1>inalign report: {run_count(replays)}</h1>
 <h2>Errors against the truth</h2>
 <p>Attitude error at the end of the static window (estimate minus truth, Euler angles
 REP-103); bias errors: estimate minus the true bias at the window end; position and velocity
@@ -866,6 +1218,7 @@ def _labels(outputs: list[Path]) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    refuse_existing_output(args.output, args.overwrite)
     outputs: list[Path] = list(args.outputs)
     replays = [
         read_replay(out, label) for out, label in zip(outputs, _labels(outputs), strict=True)
@@ -889,22 +1242,35 @@ def run(args: argparse.Namespace) -> int:
         if data.metadata is not None and ends:
             resimulate_bias(data, max(ends) + 1.0)
     summary = [summary_row(r) for r in replays]
+    notes += mark_coincident(replays)
     with output_path(args.output, overwrite=args.overwrite) as out_dir:
         out_dir.mkdir()
         final_dir = args.output.resolve()
         figures: list[tuple[str, str]] = []
+        if figure_alignment(out_dir / "alignment.png", replays):
+            figures.append(("alignment.png", GLANCE_CAPTION))
+            if any(not alignment_parameters(r)[1] for r in replays if r.aligned):
+                notes.append(
+                    "alignment.png: a run without parameters in its alignment.json is drawn "
+                    "against the default priors"
+                )
         if figure_bias(out_dir / "bias.png", replays):
             figures.append(("bias.png", "bias estimates ±1σ of the fine-alignment filter"))
         else:
             notes.append("no filter trace (mode coarse, or replays without filter.npz)")
-        figure_attitude(out_dir / "attitude.png", replays)
-        figures.append(("attitude.png", "roll, pitch and yaw through the window and the motion"))
-        figure_navigation(out_dir / "velocity.png", replays, "velocity")
-        figures.append(
-            ("velocity.png", "velocity after the window, without and with fine alignment")
-        )
-        figure_navigation(out_dir / "position.png", replays, "position")
-        figures.append(("position.png", "position after the window"))
+        if any(r.window is not None for r in replays):
+            figure_attitude(out_dir / "attitude.png", replays)
+            figures.append(
+                ("attitude.png", "roll, pitch and yaw through the window and the motion")
+            )
+        if figure_navigation(out_dir / "velocity.png", replays, "velocity"):
+            figures.append(
+                ("velocity.png", "velocity after the window, without and with fine alignment")
+            )
+            figure_navigation(out_dir / "position.png", replays, "position")
+            figures.append(("position.png", "position after the window, a column per mode"))
+        else:
+            notes.append("no navigation output (no run aligned)")
         if figure_errors(out_dir / "errors.png", replays):
             figures.append(("errors.png", "errors against the truth"))
         for k, data in enumerate(inputs.values()):
@@ -915,7 +1281,8 @@ def run(args: argparse.Namespace) -> int:
             notes.append(
                 "truth: attitude and position from /truth/pose, velocity its time derivative; "
                 "the estimated attitude is /imu/data (the IMU frame), position and velocity "
-                "/odometry/ins"
+                "/odometry/ins; the attitude error is the rotation from the true attitude to "
+                "the estimate, about E, N and U"
             )
         for data in inputs.values():
             if data.metadata is not None and data.bias_reference != "none":
@@ -925,8 +1292,17 @@ def run(args: argparse.Namespace) -> int:
         document = {"replays": summary, "check_times_s": list(CHECK_TIMES_S), "notes": notes}
         text = json.dumps(_json_safe(document), indent=2, allow_nan=False)
         (out_dir / "summary.json").write_text(text + "\n")
-    print(f"wrote {args.output}/index.html ({len(figures)} figures, {len(replays)} replay(s))")
+    print(f"wrote {args.output}/index.html ({len(figures)} figures, {run_count(replays)})")
     return 0
+
+
+def run_count(replays: list[Replay]) -> str:
+    """'3 replays and 1 live run': what the report holds."""
+    live = sum(r.live for r in replays)
+    parts = [f"{len(replays) - live} replay{'s' if len(replays) - live != 1 else ''}"]
+    if live:
+        parts.append(f"{live} live run{'s' if live != 1 else ''}")
+    return " and ".join(parts)
 
 
 def _json_safe(value: Any) -> Any:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import shutil
 import struct
+import warnings
+from dataclasses import dataclass
 from html.parser import HTMLParser
 from pathlib import Path
 from typing import Any
@@ -13,7 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from inalign_nodes import cli
+from inalign_nodes import cli, report_cmd
 from inalign_nodes.bagio import POSE_TYPE, BagWriter, typestore
 from inalign_nodes.report_cmd import read_topics
 
@@ -64,9 +68,19 @@ class _Page(HTMLParser):
             self._cell.append(data)
 
 
+@dataclass
+class ReportRun:
+    """The replays, the report over them, and each figure as the report drew it."""
+
+    paths: dict[str, Path]
+    figures: dict[str, Any]
+    stdout: str
+
+
 @pytest.fixture(scope="module")
-def replays(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """A 25 s rest + 23 s pendulum swing at 50 Hz, replayed in modes coarse and full."""
+def report_run(tmp_path_factory: pytest.TempPathFactory) -> ReportRun:
+    """A 25 s rest + 23 s pendulum swing at 50 Hz, replayed in modes coarse and full, and a
+    live run that is the full replay of the same samples (as `inalign_demo` makes it)."""
     root = tmp_path_factory.mktemp("report")
     bag = root / "pendulum"
     argv = ["simulate", "static-pendulum", "-o", str(bag), "--rate", "50"]
@@ -75,12 +89,29 @@ def replays(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     for mode in ("coarse", "full"):
         paths[mode] = root / mode
         assert cli.main(["replay", str(bag), "-o", str(paths[mode]), "--mode", mode]) == 0
+    paths["live"] = root / "live"
+    shutil.copytree(paths["full"], paths["live"])
+    doc = json.loads((paths["live"] / "alignment.json").read_text())
+    doc["source"] = "live graph: alignment/result (here a copy of the full replay)"
+    (paths["live"] / "alignment.json").write_text(json.dumps(doc))
     paths["report"] = root / "report"
-    assert (
-        cli.main(["report", str(paths["coarse"]), str(paths["full"]), "-o", str(paths["report"])])
-        == 0
-    )
-    return paths
+    figures: dict[str, Any] = {}
+    save = report_cmd._save
+
+    def keep(fig: Any, path: Path, *args: Any, **kwargs: Any) -> None:
+        save(fig, path, *args, **kwargs)
+        figures[path.name] = fig
+
+    with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stdout(io.StringIO()) as out:
+        patch.setattr(report_cmd, "_save", keep)
+        runs = [str(paths[k]) for k in ("coarse", "full", "live")]
+        assert cli.main(["report", *runs, "-o", str(paths["report"])]) == 0
+    return ReportRun(paths, figures, out.getvalue())
+
+
+@pytest.fixture(scope="module")
+def replays(report_run: ReportRun) -> dict[str, Path]:
+    return report_run.paths
 
 
 def _page(report: Path) -> _Page:
@@ -98,12 +129,14 @@ def test_every_figure_is_a_valid_png_of_laptop_size(replays: dict[str, Path]) ->
 
     pngs = sorted(replays["report"].glob("*.png"))
     names = {p.name for p in pngs}
-    assert {"bias.png", "attitude.png", "velocity.png", "position.png", "errors.png"} <= names
+    expected = {"alignment.png", "bias.png", "attitude.png", "velocity.png", "position.png"}
+    assert expected | {"errors.png"} <= names
     for png in pngs:
         data = png.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n", png.name
         width, height = struct.unpack(">II", data[16:24])
-        assert (width, height) == (1000, 600), png.name
+        # The alignment at a glance is taller: its sigma bars above the bias traces.
+        assert (width, height) == ((1000, 750) if png.name == "alignment.png" else (1000, 600))
         pixels = image.imread(png)
         assert pixels.shape[:2] == (height, width)
         assert float(np.std(pixels)) > 0.0, png.name
@@ -119,8 +152,8 @@ def test_every_image_and_link_of_the_page_resolves(replays: dict[str, Path]) -> 
 
 def test_the_table_has_one_row_per_replay_with_finite_numbers(replays: dict[str, Path]) -> None:
     rows = _page(replays["report"]).tables["summary"]
-    assert [r[0] for r in rows] == ["coarse", "full"]
-    assert [r[1] for r in rows] == ["coarse", "full"]
+    assert [r[0] for r in rows] == ["coarse", "full", "live"]
+    assert [r[1] for r in rows] == ["coarse", "full", "full"]
     for row in rows:
         values = [v for cell in row[3:] for v in _numbers(cell)]
         assert len(values) == 1 + 3 + 3 + 3 + 4
@@ -129,7 +162,7 @@ def test_the_table_has_one_row_per_replay_with_finite_numbers(replays: dict[str,
 
 def _summary(replays: dict[str, Path]) -> dict[str, dict[str, Any]]:
     doc = json.loads((replays["report"] / "summary.json").read_text())
-    return {row["mode"]: row for row in doc["replays"]}
+    return {row["label"]: row for row in doc["replays"]}
 
 
 def test_tilt_error_is_the_horizontal_accelerometer_bias_over_g(
@@ -182,6 +215,124 @@ def test_replay_writes_the_filter_trace_over_the_static_window(replays: dict[str
         assert np.all(sd[-1] < sd[0])
     with np.load(replays["coarse"] / "filter.npz") as trace:
         assert trace["stamp_s"].shape == (0,) and trace["gyro_bias_rad_s"].shape == (0, 3)
+
+
+def _lines(ax: Any) -> dict[str, Any]:
+    return {line.get_label(): line for line in ax.get_lines()}
+
+
+def test_each_mode_gets_its_own_panels_and_scale_for_position_and_velocity(
+    report_run: ReportRun,
+) -> None:
+    for name in ("position.png", "velocity.png"):
+        axes = np.array(report_run.figures[name].axes).reshape(3, -1)
+        assert [ax.get_title() for ax in axes[0]] == ["mode coarse", "mode full"], name
+        assert set(_lines(axes[0, 1])) >= {"full", "truth"}
+    for row in np.array(report_run.figures["position.png"].axes).reshape(3, -1):
+        coarse, full = (np.ptp(ax.get_ylim()) for ax in row)
+        # Coarse alone drifts far more: on a shared axis full would be a flat line.
+        assert coarse > 3.0 * full
+
+
+def test_a_live_run_that_repeats_a_replay_is_drawn_dashed_on_it_and_said_to_coincide(
+    report_run: ReportRun,
+) -> None:
+    label = "live (coincides with full)"
+    for name, ax in (
+        ("position.png", report_run.figures["position.png"].axes[1]),
+        ("attitude.png", report_run.figures["attitude.png"].axes[0]),
+        ("errors.png", report_run.figures["errors.png"].axes[0]),
+    ):
+        lines = _lines(ax)
+        assert label in lines, (name, list(lines))
+        assert lines[label].get_linestyle() == "--" and lines["full"].get_linestyle() == "-"
+        np.testing.assert_allclose(lines[label].get_ydata(), lines["full"].get_ydata())
+    page = (report_run.paths["report"] / "index.html").read_text()
+    assert "live coincides with full" in page
+    assert "<h1>inalign report: 2 replays and 1 live run</h1>" in page
+    assert report_run.stdout.strip().endswith("(7 figures, 2 replays and 1 live run)")
+
+
+def test_attitude_errors_are_the_rotation_from_truth_to_estimate(report_run: ReportRun) -> None:
+    # Independent of the figure's formula: the angle between two attitudes is
+    # 2 acos |<q_est, q_true>|; the three plotted components are that angle's vector.
+    fig = report_run.figures["errors.png"]
+    doc = json.loads((report_run.paths["coarse"] / "alignment.json").read_text())
+    t_end = doc["static_window"]["end"]
+    parts = [_lines(ax)["coarse"] for ax in fig.axes[:3]]
+    t = parts[0].get_xdata() + t_end
+    err = np.column_stack([line.get_ydata() for line in parts])
+    after = t > t_end
+    est = read_topics(report_run.paths["coarse"] / "bag", {"/imu/data": [3, 0, 1, 2]})
+    truth = read_topics(report_run.paths["bag"], {"/truth/pose": [6, 3, 4, 5]})
+    q_est = est["/imu/data"][1][np.searchsorted(est["/imu/data"][0], t[after])]
+    q_true = truth["/truth/pose"][1][np.searchsorted(truth["/truth/pose"][0], t[after])]
+    angle = np.degrees(2.0 * np.arccos(np.clip(np.abs(np.sum(q_est * q_true, axis=1)), 0, 1)))
+    np.testing.assert_allclose(np.linalg.norm(err[after], axis=1), angle, atol=1e-4)
+    assert np.all(np.abs(err) <= 180.0)
+
+
+def test_the_alignment_at_a_glance_holds_each_sigma_against_its_floor(
+    report_run: ReportRun,
+) -> None:
+    fig = report_run.figures["alignment.png"]
+    attitude, gyro, accel = fig.axes[:3]
+    # At rest the tilt cannot be known better than the horizontal accelerometer bias over
+    # g (5 mg: 0.2865 deg), the heading not better than the magnetic reference (2 deg); the
+    # gyro and accelerometer priors are 0.2 deg/s (720 deg/h) and 5 mg.
+    for ax, expected in (
+        (attitude, [0.2865, 0.2865, 2.0]),
+        (gyro, [720.0] * 3),
+        (accel, [5.0] * 3),
+    ):
+        (marks,) = [c for c in ax.collections if c.get_label() in report_cmd._REFERENCE_LABELS]
+        x = [segment[0, 0] for segment in marks.get_segments()]
+        np.testing.assert_allclose(x, expected, rtol=2e-3)
+    doc = json.loads((report_run.paths["full"] / "alignment.json").read_text())
+    full_bars = [bar.get_width() for bar in attitude.containers[1]]
+    np.testing.assert_allclose(full_bars, doc["attitude"]["stddev_deg"])
+    # The coincident live run adds nothing: two runs, and the full one's biases below.
+    assert len(attitude.containers) == 2
+    assert len(fig.axes) == 9
+    page = (report_run.paths["report"] / "index.html").read_text()
+    assert 'src="alignment.png"' in page
+
+
+def test_the_imu_legends_are_beside_the_data(report_run: ReportRun) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = report_run.figures["imu_1.png"]
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    for ax in fig.axes:
+        legend = ax.get_legend()
+        assert legend is not None
+        assert not legend.get_window_extent(renderer).overlaps(ax.get_window_extent(renderer))
+
+
+def test_a_report_on_a_failed_replay_prints_no_library_warning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bag = tmp_path / "swing"
+    assert cli.main(["simulate", "pendulum", "-o", str(bag), "--duration", "12"]) == 0
+    assert cli.main(["replay", str(bag), "-o", str(tmp_path / "failed")]) == 2
+    capsys.readouterr()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert cli.main(["report", str(tmp_path / "failed"), "-o", str(tmp_path / "r")]) == 0
+    assert [str(w.message) for w in caught] == []
+    out, err = capsys.readouterr()
+    assert err == "" and "1 replay)" in out
+    for target in _page(tmp_path / "r").sources:
+        assert (tmp_path / "r" / target).is_file()
+
+
+def test_an_existing_report_is_refused_naming_overwrite(
+    replays: dict[str, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["report", str(replays["full"]), "-o", str(replays["report"])]
+    assert cli.main(argv) == cli.EXIT_BAD_INPUT
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "exists already" in line and "--overwrite" in line
 
 
 def test_a_replay_whose_input_bag_is_gone_is_reported_without_truth(
