@@ -30,7 +30,8 @@ setup: $(VENV)/.installed $(WS)/install/.built
 
 $(VENV)/.installed: $(WS)/requirements.txt $(WS)/constraints.txt
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV_FLAGS) $(VENV)
-	@echo "installing the environment into .venv (first run: about a minute)"
+	@echo "installing the Python environment into .venv: the ROS 2 wheels, numpy, scipy, numba," \
+		"matplotlib, the test tools (a fresh machine: about 1.5 min; log in .venv/pip.log)"
 	@$(REQ_FILTER) $(WS)/requirements.txt > $(VENV)/requirements.effective.txt
 	@$(VENV)/bin/python -m pip install --disable-pip-version-check \
 		-r $(VENV)/requirements.effective.txt -c $(WS)/constraints.txt > $(VENV)/pip.log 2>&1 \
@@ -44,7 +45,8 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 		--event-handlers console_cohesion- summary+ status- > $(WS)/log/make-build.log 2>&1 \
 		|| { cat $(WS)/log/make-build.log; exit 1; }
 	@grep '^Summary' $(WS)/log/make-build.log
-	@echo "compiled kernels: numba's cache and the module built ahead of time (about a minute)"
+	@echo "compiling the filter kernels: numba's cache and the ahead-of-time module" \
+		"(a fresh machine: about 1.5 min; later runs: seconds)"
 	@$(ACTIVATE) && python -c "from inalign_core import aot, filter_kernels; \
 		aot.main(); filter_kernels.warm_up()"
 	@touch $@
