@@ -193,6 +193,8 @@ def test_inalign_graph_runs_the_three_nodes_from_one_parameter_file(
     _, executor, got = listener
     link = _emulator(processes, tmp_path)
     params = {
+        # A shared section with a typo: each of the three nodes says it ignores it.
+        "/**": {"ros__parameters": {"mode": "full", "latitude_dge": 52.5}},
         "gx2_node": {"ros__parameters": {"port": str(link), "device_time_scale": SPEED}},
         "alignment_node": {
             "ros__parameters": {"min_static_s": 6.0, "max_static_s": 8.0, "coarse_s": 3.0}
@@ -213,4 +215,7 @@ def test_inalign_graph_runs_the_three_nodes_from_one_parameter_file(
     # Each node read its own section: the window length and the child frame show it.
     assert "waiting for 6 to 8 s of rest" in graph.stderr()
     assert got["odometry"][0].child_frame_id == "robot"
+    warned = [line for line in graph.stderr().splitlines() if "parameter latitude_dge" in line]
+    assert len(warned) == 3, graph.stderr()
+    assert all("did you mean latitude_deg?" in line for line in warned)
     assert math.isfinite(got["odometry"][-1].pose.pose.position.x)

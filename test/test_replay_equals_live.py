@@ -30,10 +30,11 @@ NAVIGATED = 400  # odometry messages to compare: into the swing
 
 
 def _write_params(path: Path) -> Path:
-    common = {"latitude_deg": 45.0, "longitude_deg": 9.0, "height_m": 100.0}
+    # The site once, for both nodes (as the shipped file has it); each node's own after it.
     document = {
-        "alignment_node": {"ros__parameters": {**common, **FAST_ALIGNMENT}},
-        "strapdown_node": {"ros__parameters": {**common, "buffer_s": 5.0}},
+        "/**": {"ros__parameters": {"latitude_deg": 45.0, "longitude_deg": 9.0, "height_m": 100.0}},
+        "alignment_node": {"ros__parameters": FAST_ALIGNMENT},
+        "strapdown_node": {"ros__parameters": {"buffer_s": 5.0}},
     }
     path.write_text(yaml.safe_dump(document))
     return path
@@ -80,6 +81,8 @@ def test_replay_of_the_consumed_samples_reproduces_the_live_result_and_odometry(
         consumed_align = graph.alignment.imu_messages
         consumed_nav = graph.strapdown.imu_messages
         live_result = graph.alignment.aligner.result
+        # The /** section reached both nodes (100 m is not the default height).
+        assert graph.alignment.aligner.config.h_m == graph.strapdown.config.h_m == 100.0
     assert got.result, "the live graph published no alignment/result"
     assert live_result is not None and live_result.aligned
     # The recording holds exactly what both nodes consumed.
@@ -94,6 +97,7 @@ def test_replay_of_the_consumed_samples_reproduces_the_live_result_and_odometry(
     document = json.loads((out / "alignment.json").read_text())
     assert document["status"] == "aligned"
     assert document["input"]["imu_messages"] == len(got.raw)
+    assert document["parameters"]["height_m"] == 100.0
 
     # The same alignment: attitude, biases and their covariances.
     replayed = _bag_rows(out / "bag", "/alignment/result", Imu)

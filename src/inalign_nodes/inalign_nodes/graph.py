@@ -1,7 +1,8 @@
 """inalign_graph: gx2_node, alignment_node and strapdown_node in one process.
 
-Each node reads its own parameters from the usual `--ros-args` (a parameter file with
-``gx2_node:``, ``alignment_node:`` and ``strapdown_node:`` sections, or ``-p node:name:=value``).
+Each node reads its own parameters from the usual `--ros-args` (a parameter file with a
+``/**`` section for all and ``gx2_node:``, ``alignment_node:`` and ``strapdown_node:``
+sections, or ``-p node:name:=value``).
 
 The driver gets an executor thread of its own: its `imu/capture_gyro_bias` service blocks for
 the device's sampling time, and must not hold up the filters meanwhile. The alignment and

@@ -3,8 +3,9 @@
     ros2 launch inalign_nodes inalign.launch.py port:=/dev/ttyUSB0 namespace:=imu0 \
         params_file:=/path/to/inalign.yaml
 
-The parameter file has one section per node (the installed config/inalign.yaml holds the
-defaults); `port` overrides the driver's. All topics are relative, so `namespace` moves the
+The parameter file has a `/**` section for what the two filter nodes share and one section
+per node (the installed config/inalign.yaml holds the defaults); `port` overrides the
+driver's. All topics are relative, so `namespace` moves the
 whole graph (except /diagnostics).
 """
 
