@@ -121,7 +121,9 @@ class Progress:
     def _draw(self, fraction: float) -> None:
         self._shown = fraction
         filled = int(fraction * 30)
-        self.stream.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {fraction * 100:5.1f} %")
+        # Rounded down: 100 % only when it is done.
+        percent = math.floor(fraction * 1000.0) / 10.0
+        self.stream.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {percent:5.1f} %")
         self.stream.flush()
 
 

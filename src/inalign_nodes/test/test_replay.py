@@ -262,6 +262,7 @@ def test_the_progress_bar_ends_at_100_percent_and_its_line_before_an_error(
     frames = terminal.getvalue().split("\r")
     assert len(frames) > 3, frames
     assert frames[-1] == f"[{'#' * 30}] 100.0 %\n", frames[-3:]
+    assert sum("100.0 %" in frame for frame in frames) == 1, "100 % only when done"
     doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
     assert doc["parameters"]["min_static_s"] == 5.0, "the parameters the replay ran with"
 
