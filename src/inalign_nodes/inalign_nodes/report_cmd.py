@@ -520,17 +520,11 @@ def _stride(n: int) -> int:
 
 
 def _save(fig: Any, path: Path, top: float = 1.0) -> None:
-    """Save at the report's resolution; ``top``: the fraction above it kept for a figure
-    legend (tight_layout leaves those out)."""
+    """Save at the report's resolution; ``top``: the height fraction the axes may take (a
+    figure legend above them, which tight_layout does not see)."""
     fig.tight_layout(rect=(0.0, 0.0, 1.0, top))
     fig.savefig(path, dpi=DPI)
     _pyplot().close(fig)
-
-
-def _legend(ax: Any, **kwargs: Any) -> None:
-    """A legend, if the axes have anything labelled (matplotlib warns otherwise)."""
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(**{"loc": "best", "fontsize": 8, **kwargs})
 
 
 def _figure_legend(fig: Any, axes: Any) -> float:
@@ -634,7 +628,7 @@ def figure_imu(path: Path, data: InputData, replays: list[Replay]) -> None:
     axes[0].set_title(f"raw IMU of {data.path.name}")
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=8)
     _save(fig, path)
 
 
@@ -895,17 +889,12 @@ def _truth_match(
 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
     """The truth sample nearest to each stamp, and whether it is within half a truth period
     (the optical truth loses samples where the markers are hidden)."""
-    if truth_stamps.size == 0:
+    if truth_stamps.size < 2:
         return np.zeros(t.size, dtype=np.intp), np.zeros(t.size, dtype=bool)
-    step = float(np.median(np.diff(truth_stamps))) if truth_stamps.size > 1 else 0.0
-    right = np.clip(np.searchsorted(truth_stamps, t), 1, max(truth_stamps.size - 1, 1))
+    step = float(np.median(np.diff(truth_stamps)))
+    right = np.clip(np.searchsorted(truth_stamps, t), 1, truth_stamps.size - 1)
     left = right - 1
-    if truth_stamps.size == 1:
-        idx = np.zeros(t.size, dtype=np.intp)
-    else:
-        idx = np.where(
-            np.abs(truth_stamps[left] - t) <= np.abs(truth_stamps[right] - t), left, right
-        )
+    idx = np.where(np.abs(truth_stamps[left] - t) <= np.abs(truth_stamps[right] - t), left, right)
     ok = np.abs(truth_stamps[idx] - t) <= 0.5 * step + 1e-9
     return idx, ok
 
