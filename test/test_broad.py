@@ -1,21 +1,21 @@
 """Real data: full-mode alignment on the three BROAD trials against their optical truth.
 
-The user's workflow: `inalign allan` on the first 30 s of rest of one trial gives the noise
-parameters of that IMU (a myon aktos-t, not a GX2), `inalign replay --params` aligns every
-trial with them. Roll and pitch at the end of the initial rest are compared with the optical
-truth, the gyro bias with the mean rate over the window. Data: Laidig, Caruso, Cereatti,
-Seel, "BROAD — A Benchmark for Robust Inertial Orientation Estimation", Data 6(7), 2021,
-doi:10.3390/data6070072 (CC BY 4.0).
+The user's workflow: `inalign allan --latitude` on the first 30 s of rest of one trial gives
+the noise parameters of that IMU (a myon aktos-t, not a GX2) and the site, `inalign replay
+--params` aligns every trial with that file as it was written. Roll and pitch at the end of
+the initial rest are compared with the optical truth, the gyro bias with the mean rate over
+the window. Data: Laidig, Caruso, Cereatti, Seel, "BROAD — A Benchmark for Robust Inertial
+Orientation Estimation", Data 6(7), 2021, doi:10.3390/data6070072 (CC BY 4.0).
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-import yaml
 from support import shared_data
 
 from inalign_core.rotation import quat_conjugate, quat_from_xyzw, quat_multiply, quat_to_rotvec
@@ -34,13 +34,9 @@ BERLIN_LATITUDE_DEG = 52.5
 def params(tmp_path_factory: pytest.TempPathFactory) -> Path:
     bag = shared_data("real", "broad", TRIALS[0])
     out = tmp_path_factory.mktemp("allan") / "allan"
-    assert cli.main(["allan", str(bag), "-o", str(out), "--max-duration", "30"]) == 0
-    nodes = yaml.safe_load((out / "noise.yaml").read_text())
-    for node in nodes.values():
-        node["ros__parameters"]["latitude_deg"] = BERLIN_LATITUDE_DEG
-    path = out / "broad.yaml"
-    path.write_text(yaml.safe_dump(nodes))
-    return path
+    argv = ["allan", str(bag), "-o", str(out), "--max-duration", "30"]
+    assert cli.main([*argv, "--latitude", str(BERLIN_LATITUDE_DEG)]) == 0
+    return out / "noise.yaml"
 
 
 @pytest.mark.parametrize("trial", TRIALS)
@@ -52,6 +48,7 @@ def test_full_mode_levels_within_half_a_degree_and_finds_the_gyro_bias(
     assert cli.main(["replay", str(bag), "-o", str(out), "--params", str(params)]) == 0
     doc = json.loads((out / "alignment.json").read_text())
     assert doc["status"] == "aligned" and doc["mode"] == "full"
+    assert doc["parameters"]["latitude_deg"] == BERLIN_LATITUDE_DEG
     start, end = doc["static_window"]["start"], doc["static_window"]["end"]
     assert end - start > 20.0, doc["reason"]
     with ImuBagReader(bag) as reader:
@@ -64,3 +61,50 @@ def test_full_mode_levels_within_half_a_degree_and_finds_the_gyro_bias(
     rest_mean = np.concatenate(rates).mean(axis=0)
     bias = np.array(doc["gyro_bias_rad_s"])
     assert np.all(np.abs(bias - rest_mean) <= 0.05 * np.abs(rest_mean)), (bias, rest_mean)
+
+
+def test_the_report_of_fast_rotations_shows_no_euler_jumps(
+    params: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Trial 09 turns at up to 1000 deg/s through pitch near -90 deg: Euler angles jump by
+    # 360 deg and blow up there, the attitude error and yaw against the truth must not.
+    from inalign_nodes import report_cmd
+
+    bag = shared_data("real", "broad", TRIALS[1])
+    runs = []
+    for mode in ("coarse", "full"):
+        runs.append(tmp_path / mode)
+        argv = ["replay", str(bag), "-o", str(runs[-1]), "--params", str(params)]
+        assert cli.main([*argv, "--mode", mode]) == 0
+    figures: dict[str, Any] = {}
+    save = report_cmd._save
+
+    def keep(fig: Any, path: Path, *args: Any, **kwargs: Any) -> None:
+        save(fig, path, *args, **kwargs)
+        figures[path.name] = fig
+
+    monkeypatch.setattr(report_cmd, "_save", keep)
+    assert cli.main(["report", *map(str, runs), "-o", str(tmp_path / "report")]) == 0
+    yaw = {line.get_label(): line for line in figures["attitude.png"].axes[2].get_lines()}
+    truth = yaw["truth"]
+    for mode in ("coarse", "full"):
+        near = np.interp(yaw[mode].get_xdata(), truth.get_xdata(), truth.get_ydata())
+        assert np.all(np.abs(yaw[mode].get_ydata() - near) <= 180.0), mode
+    # The three plotted error components are the vector of the angle between estimate and
+    # truth, 2 acos |<q_est, q_true>| (an independent formula), at every plotted instant.
+    doc = json.loads((runs[0] / "alignment.json").read_text())
+    t_end = doc["static_window"]["end"]
+    parts = [
+        next(line for line in ax.get_lines() if line.get_label() == "coarse")
+        for ax in figures["errors.png"].axes[:3]
+    ]
+    t = parts[0].get_xdata() + t_end
+    error = np.column_stack([line.get_ydata() for line in parts])[t > t_end]
+    est = report_cmd.read_topics(runs[0] / "bag", {"/imu/data": [3, 0, 1, 2]})["/imu/data"]
+    poses = report_cmd.read_topics(bag, {"/truth/pose": [6, 3, 4, 5]})["/truth/pose"]
+    q_est = est[1][np.searchsorted(est[0], t[t > t_end])]
+    q_true = poses[1][np.searchsorted(poses[0], t[t > t_end])]
+    dot = np.clip(np.abs(np.sum(q_est * q_true, axis=1)), 0.0, 1.0)
+    angle = np.degrees(2.0 * np.arccos(dot))
+    assert error.shape[0] > 10_000
+    np.testing.assert_allclose(np.linalg.norm(error, axis=1), angle, atol=1e-3)
