@@ -336,7 +336,7 @@ def bench_core() -> dict[str, float]:
 
     def update() -> object:
         P[:, :] = np.eye(15)
-        return ekf.update(P, x, zupt.H, zupt.R, zupt.innovation, cross, False, gate)
+        return ekf.update(P, x, zupt.H, zupt.R, zupt.innovation, cross, False, gate, np.eye(3))
 
     session = NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0)
     out: dict[str, float] = {

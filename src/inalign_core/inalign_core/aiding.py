@@ -88,7 +88,7 @@ def zero_velocity(
     ----------
     v_enu_m_s : (3,) computed velocity, m/s
     sigma_m_s : standard deviation of the residual motion (vibration, sway), m/s
-    n_states : 15 or 21
+    n_states : 16 or 22
     """
     _check_n(n_states)
     v = _vector3(v_enu_m_s, "v_enu_m_s")
@@ -110,7 +110,7 @@ def position_hold(
     pos_enu_m : (3,) computed position, m
     pos_hold_enu_m : (3,) held position in the same local ENU frame, m
     sigma_m : standard deviation of the position hold, m
-    n_states : 15 or 21
+    n_states : 16 or 22
     """
     _check_n(n_states)
     offset = _vector3(pos_enu_m, "pos_enu_m") - _vector3(pos_hold_enu_m, "pos_hold_enu_m")
@@ -136,7 +136,7 @@ def zero_angular_rate(
     sigma_rad_s : standard deviation of the reading at rest, scalar or per axis (3,): the
         white noise of a rate averaged over ``T`` seconds is ``ARW / sqrt(T)``; add any
         vibration; rad/s
-    n_states : 15 or 21
+    n_states : 16 or 22
     """
     _check_n(n_states)
     w = _vector3(gyro_corrected_flu_rad_s, "gyro_corrected_flu_rad_s")
@@ -155,6 +155,7 @@ def magnetic_heading(
     declination_rad: float,
     sigma_rad: float,
     n_states: int = N_BASE,
+    mag_bias_rad: float = 0.0,
 ) -> Measurement:
     """Magnetometer heading (:func:`magnetic_heading_kernel`), dimension 1.
 
@@ -164,7 +165,8 @@ def magnetic_heading(
     C_enu_flu : (3, 3) computed attitude
     declination_rad : magnetic declination, east positive, rad (0: "north" is magnetic north)
     sigma_rad : heading standard deviation, rad
-    n_states : 15 or 21
+    n_states : 16 or 22
+    mag_bias_rad : the estimate of the magnetic reference's error, rad
 
     Raises
     ------
@@ -176,7 +178,10 @@ def magnetic_heading(
     H, R, y = _arrays(1, n_states)
     C = np.ascontiguousarray(C_enu_flu, dtype=np.float64)
     variance = _positive(sigma_rad, "sigma_rad") ** 2
-    if not magnetic_heading_kernel(m_b, C, float(declination_rad), variance, H, R, y):
+    usable = magnetic_heading_kernel(
+        m_b, C, float(declination_rad) + float(mag_bias_rad), variance, H, R, y
+    )
+    if not usable:
         raise AidingError(
             "magnetic field is (nearly) vertical or zero; no heading can be formed "
             f"(field in ENU {(C @ m_b).tolist()})"
@@ -242,7 +247,7 @@ def zero_angular_rate_kernel(
         H[a, 6] = C[1, a] * wi2 - C[2, a] * wi1
         H[a, 7] = -C[0, a] * wi2
         H[a, 8] = C[0, a] * wi1
-        if n == 21:
+        if n == 22:
             H[a, 15 + a] = w_ie_b
         R[a, a] = variance[a]
 
@@ -259,14 +264,16 @@ def magnetic_heading_kernel(
 ) -> bool:
     """Magnetometer heading: the field's azimuth in the computed frame versus magnetic north.
 
-    Magnetic north lies ``declination`` east of true north, i.e. at ENU azimuth
-    ``pi/2 - declination``. The innovation is ``wrap(azimuth(C_nb m_b) - (pi/2 -
-    declination))``, which equals computed yaw minus magnetometer yaw. Since
-    ``C_nb_computed m_b = (I - [phi x]) m^n``, the exact Jacobian with respect to phi is
-    ``d az / d m^n @ [m^n x] = [m_U m_E, m_U m_N, -(m_E^2 + m_N^2)] / (m_E^2 + m_N^2)``:
-    the last entry is the yaw error, the first two the tilt-to-heading coupling through the
-    field's inclination (``tan I``). Returns False (nothing written) when the field is
-    (nearly) vertical or zero, so that no heading can be formed.
+    Magnetic north lies ``declination`` (the configured one plus the estimate of the
+    reference's error) east of true north, i.e. at ENU azimuth ``pi/2 - declination``. The
+    innovation is ``wrap(azimuth(C_nb m_b) - (pi/2 - declination))``, computed yaw minus
+    magnetometer yaw: ``y = -phi_U - d_mag``, with ``d_mag`` the reference's residual error
+    (the last state). The update corrects heading only: the tilt also turns the projected
+    field (by up to ``tan I`` times the tilt error, I the inclination), but the level
+    comes from the accelerometer alone; that share of the heading error is constant like
+    the reference's and is counted in its sigma, not fed to the tilt. Returns False
+    (nothing written) when the field is (nearly) vertical or zero, so that no heading can
+    be formed.
     """
     me = C[0, 0] * m_b[0] + C[0, 1] * m_b[1] + C[0, 2] * m_b[2]
     mn = C[1, 0] * m_b[0] + C[1, 1] * m_b[1] + C[1, 2] * m_b[2]
@@ -279,8 +286,42 @@ def magnetic_heading_kernel(
     two_pi = 2.0 * math.pi
     y[0] = d - two_pi * math.floor(d / two_pi + 0.5)
     H[:, :] = 0.0
-    H[0, 6] = mu * me / h2
-    H[0, 7] = mu * mn / h2
     H[0, 8] = -1.0
+    H[0, H.shape[1] - 1] = -1.0
     R[0, 0] = variance
     return True
+
+
+@kernel
+def gravity_reaction_kernel(
+    f_corr: FloatArray,
+    C: FloatArray,
+    gravity: float,
+    variance: float,
+    H: FloatArray,
+    R: FloatArray,
+    y: FloatArray,
+) -> None:
+    """At rest the specific force is the reaction to gravity: ``y = C_nb f_corrected - (0, 0,
+    g)`` in ENU.
+
+    With ``f_corrected = f + db (+ diag(f) ds)`` and ``C_nb_computed = (I - [phi x]) C_nb``,
+    ``y = f^n x phi + C_nb db (+ C_nb diag(f) ds)``: the term the velocity error integrates
+    at rest. Used as a test, not an update: a rest whose specific force fails its gate is
+    an acceleration the static detector could not see (a slow horizontal acceleration
+    hardly changes ``|f|``). ``variance`` of each component of the mean reading, (m/s²)².
+    """
+    n = H.shape[1]
+    H[:, :] = 0.0
+    R[:, :] = 0.0
+    for a in range(3):
+        y[a] = C[a, 0] * f_corr[0] + C[a, 1] * f_corr[1] + C[a, 2] * f_corr[2]
+        R[a, a] = variance
+        for j in range(3):
+            H[a, 12 + j] = C[a, j]
+            if n == 22:
+                H[a, 18 + j] = C[a, j] * f_corr[j]
+    y[2] -= gravity
+    # (0, 0, g) x phi = (-g phi_N, g phi_E, 0)
+    H[0, 7] = -gravity
+    H[1, 6] = gravity

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 import numpy as np
@@ -42,6 +42,7 @@ from inalign_core.rotation import (
     euler_to_quat,
     quat_conjugate,
     quat_multiply,
+    quat_to_dcm,
     quat_to_euler,
     quat_to_rotvec,
 )
@@ -63,6 +64,9 @@ GRAVITY_TOLERANCE = 0.2
 # An uncalibrated accelerometer's scale error changes |f| at rest by this fraction of g
 # without any motion; the static detector tolerates it (with the bias σ) in the norm test.
 SCALE_TOLERANCE = 0.005
+# Without a magnetometer the yaw is a choice: its error at the start is zero but for this
+# (the filter's covariance stays positive definite), rad.
+YAW_FRAME_SIGMA = 1e-5
 # The IMU rate is estimated from this many first usable samples.
 RATE_SAMPLES = 21
 
@@ -93,7 +97,12 @@ class AlignerConfig:
     coarse_s : the coarse alignment averages this many seconds of rest, s
     lat_rad, lon_rad, h_m : where the unit stands (gravity, Earth rate), rad, rad, m
     declination_rad : magnetic declination, east positive (0: "north" is magnetic north)
-    use_mag : use the magnetometer for heading (False: yaw is unknown, 0 with σ = 180°)
+    use_mag : use the magnetometer for heading. Without it the heading is a choice, not a
+        measurement (REP-105 lets odom start at any yaw): the attitude starts at
+        ``initial_yaw_rad`` with no yaw uncertainty, and the result says the heading is
+        unreferenced
+    initial_yaw_rad : the ENU yaw of the IMU's x axis at the alignment without a
+        magnetometer (0: east, and odom's x axis is the unit's at the start), rad
     detector_window_s, detector_false_alarm, detector_margin, detector_bias_sigmas : the
         GLRT detector (see :meth:`GlrtConfig.from_noise_model`)
     motion_gap_s : a disturbance shorter than this inside a rest is bridged, s
@@ -101,7 +110,9 @@ class AlignerConfig:
     filter_rate_hz : EKF rate, Hz
     zupt_sigma_m_s, position_hold_sigma_m, mag_sigma_rad, mag_rate_hz : the aiding
     mag_heading_bias_sigma_rad : how far the magnetic reference itself may be off (residual
-        hard/soft iron, local disturbance): the heading can never be better, rad
+        hard/soft iron, local disturbance, an unknown declination): the heading can never be
+        better, rad
+    mag_heading_bias_tau_s : its correlation time (a Gauss-Markov state of the filter), s
     """
 
     mode: str = "full"
@@ -113,6 +124,7 @@ class AlignerConfig:
     h_m: float = 0.0
     declination_rad: float = 0.0
     use_mag: bool = True
+    initial_yaw_rad: float = 0.0
     detector_window_s: float = 0.2
     detector_false_alarm: float = 1e-3
     detector_margin: float = 1.0
@@ -125,6 +137,7 @@ class AlignerConfig:
     mag_sigma_rad: float = math.radians(3.0)
     mag_rate_hz: float = 1.0
     mag_heading_bias_sigma_rad: float = math.radians(2.0)
+    mag_heading_bias_tau_s: float = 600.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -143,6 +156,7 @@ class AlignerConfig:
             "mag_sigma_rad",
             "mag_rate_hz",
             "mag_heading_bias_sigma_rad",
+            "mag_heading_bias_tau_s",
         )
         for name in positive:
             value = getattr(self, name)
@@ -157,6 +171,8 @@ class AlignerConfig:
             raise AlignerError(f"latitude must be inside (-90°, 90°), got {self.lat_rad} rad")
         if not (math.isfinite(self.motion_gap_s) and self.motion_gap_s >= 0.0):
             raise AlignerError(f"motion_gap_s must be >= 0, got {self.motion_gap_s!r}")
+        if not math.isfinite(self.initial_yaw_rad):
+            raise AlignerError(f"initial_yaw_rad must be finite, got {self.initial_yaw_rad!r}")
 
     def nav_config(self) -> NavConfig:
         """The Navigator settings of the fine alignment in this mode."""
@@ -173,6 +189,9 @@ class AlignerConfig:
             position_hold_sigma_m=self.position_hold_sigma_m,
             mag_sigma_rad=self.mag_sigma_rad,
             max_gap_s=self.max_gap_s,
+            mag_bias_sigma_rad=self.mag_heading_bias_sigma_rad,
+            mag_bias_tau_s=self.mag_heading_bias_tau_s,
+            level_from_accel=True,
         )
 
 
@@ -217,6 +236,8 @@ class AlignmentResult:
     rate_hz : the IMU rate estimated from the stamps
     lat_rad, lon_rad, h_m : where the alignment happened
     declination_rad : the declination used (for the compass heading in reports)
+    heading_reference : "magnetic", or "none" when the heading is a choice (no
+        magnetometer): then there is no compass heading
     """
 
     status: str
@@ -238,6 +259,7 @@ class AlignmentResult:
     lon_rad: float = 0.0
     h_m: float = 0.0
     declination_rad: float = 0.0
+    heading_reference: str = "magnetic"
 
     @property
     def aligned(self) -> bool:
@@ -262,6 +284,8 @@ class AlignmentResult:
             accel_bias_cov=self.accel_bias_cov,
             gyro_bias_rad_s=self.gyro_bias_rad_s,
             accel_bias_m_s2=self.accel_bias_m_s2,
+            heading_from_mag=self.heading_reference == "magnetic",
+            level_from_accel=True,
         )
 
     def to_dict(self) -> dict[str, object]:
@@ -273,6 +297,7 @@ class AlignmentResult:
             "static_window": {"start": self.window_start_s, "end": self.window_end_s},
             "samples": self.samples,
             "rate_hz": self.rate_hz,
+            "heading_reference": self.heading_reference,
         }
         if not self.aligned:
             doc.update(
@@ -297,7 +322,11 @@ class AlignmentResult:
                 "roll_deg": float(rpy[0]),
                 "pitch_deg": float(rpy[1]),
                 "yaw_deg": float(rpy[2]),
-                "heading_deg": compass_heading_deg(float(rpy[2])),
+                "heading_deg": (
+                    compass_heading_deg(float(rpy[2]))
+                    if self.heading_reference == "magnetic"
+                    else None
+                ),
                 "stddev_deg": np.degrees(np.sqrt(np.diag(self.attitude_cov_rad2))).tolist(),
             },
             coarse={
@@ -601,11 +630,10 @@ class Aligner:
         self.counts.in_window += 1
         has_mag = bool(np.all(np.isfinite(m)))
         self.counts.mag_in_window += has_mag
-        if self._coarse_q is None or self.config.mode == "coarse":
-            win.accel_sum += f
-            if has_mag:
-                win.mag_sum += m
-                win.mag_count += 1
+        win.accel_sum += f
+        if has_mag:
+            win.mag_sum += m
+            win.mag_count += 1
         if self._coarse_q is None:
             self._coarse_rows.append(row)
             if t - win.start_s >= self.config.coarse_s:
@@ -649,32 +677,36 @@ class Aligner:
             self._coarse_rows = []
             return
         P0 = self._coarse_covariance(accel, mag, win.end_s - win.start_s)
+        nav_config = replace(
+            cfg.nav_config(), mag_bias_sigma_rad=self._mag_reference_sigma(accel, mag)
+        )
         self._navigator = Navigator(
-            self._initial_state(self._coarse_q, win.start_s, P0),
-            self.noise,
-            cfg.nav_config(),
+            self._initial_state(self._coarse_q, win.start_s, P0), self.noise, nav_config
         )
         rows, self._coarse_rows = self._coarse_rows, []
         self._pending_nav = rows
         self._flush_navigator()
 
     def _coarse_from(self, accel: FloatArray, mag: FloatArray | None) -> FloatArray:
-        """Coarse attitude: leveling plus magnetic heading, or yaw 0 without magnetometer."""
+        """Coarse attitude: leveling plus magnetic heading, or the chosen yaw without one."""
         if mag is not None:
             return coarse.coarse_alignment(accel, mag, self.config.declination_rad).q_enu_flu
         roll, pitch = coarse.level(accel)
-        return euler_to_quat(roll, pitch, 0.0)
+        return euler_to_quat(roll, pitch, self.config.initial_yaw_rad)
 
     def _coarse_covariance(
         self, accel: FloatArray, mag: FloatArray | None, duration_s: float
     ) -> FloatArray:
-        """Error covariance (15 states) of a coarse alignment from these window means.
+        """Error covariance (16 states) of a coarse alignment from these window means.
 
         A horizontal accelerometer bias tilts the leveled frame by bias / g and, through the
         field's inclination, turns the magnetic heading: the attitude error is ``J b`` with
         ``J`` the Jacobian of the coarse attitude with respect to the bias (taken by finite
         differences of the very function used). Keeping that correlation in the prior is
-        what stops the filter from claiming a tilt better than bias / g at rest.
+        what stops the filter from claiming a tilt better than bias / g at rest. The
+        magnetic heading's error is the reference's own (the last state, fully correlated
+        with it) plus the readings' noise averaged over the window; without a magnetometer
+        the yaw is the chosen one, exactly.
         """
         noise, cfg = self.noise, self.config
         q0 = self._coarse_from(accel, mag)
@@ -687,31 +719,50 @@ class Aligner:
                 quat_multiply(self._coarse_from(biased, mag), quat_conjugate(q0))
             )
         J /= step
+        if mag is not None:
+            # The tilt turns the magnetic heading too, but that share of its error is the
+            # reference's (in its sigma): heading updates cannot see it, so the prior must
+            # not tie the heading to the accelerometer bias either.
+            J[2, :] = 0.0
         P_ba = np.diag(noise.accel_bias_sigma_m_s2**2)
         level_noise = float(np.max(noise.accel_vrw_m_s_sqrt_s)) / (
             self.gravity_m_s2 * math.sqrt(duration_s)
         )
         win = self._window
         mag_samples = max(1, win.mag_count if win is not None else 1)
-        # The magnetic reference's own error plus its noise averaged over the window.
-        yaw = (
-            math.hypot(self._mag_heading_sigma(), cfg.mag_sigma_rad / math.sqrt(mag_samples))
-            if cfg.use_mag
-            else math.pi
+        reference = self._mag_reference_sigma(accel, mag)
+        yaw_noise = (
+            cfg.mag_sigma_rad / math.sqrt(mag_samples) if mag is not None else YAW_FRAME_SIGMA
         )
-        P = np.zeros((em.N_BASE, em.N_BASE))
+        n = em.N_BASE
+        P = np.zeros((n, n))
         P[em.POS, em.POS] = np.eye(3) * 1e-6
         P[em.VEL, em.VEL] = np.eye(3) * 1e-6
-        P[em.ATT, em.ATT] = J @ P_ba @ J.T + np.diag([level_noise**2, level_noise**2, yaw**2])
+        P[em.ATT, em.ATT] = J @ P_ba @ J.T + np.diag([level_noise**2, level_noise**2, yaw_noise**2])
         P[em.ATT, em.ACCEL_BIAS] = J @ P_ba
         P[em.ACCEL_BIAS, em.ATT] = P_ba @ J.T
         P[em.ACCEL_BIAS, em.ACCEL_BIAS] = P_ba
         P[em.GYRO_BIAS, em.GYRO_BIAS] = np.diag(noise.gyro_bias_sigma_rad_s**2)
+        P[em.MAG_BIAS, em.MAG_BIAS] = reference**2
+        if mag is not None:
+            # phi_U = -(heading error) = -(the reference's error) - noise
+            P[8, 8] += reference**2
+            P[8, em.MAG_BIAS] = P[em.MAG_BIAS, 8] = -(reference**2)
         return 0.5 * (P + P.T)
 
-    def _mag_heading_sigma(self) -> float:
-        """Heading uncertainty of the magnetic reference itself (calibration residual)."""
-        return self.config.mag_heading_bias_sigma_rad
+    def _mag_reference_sigma(self, accel: FloatArray, mag: FloatArray | None) -> float:
+        """How far magnetic north may be from where the filter takes it: the reference's
+        own error and the share of the unobservable tilt (bias / g) that the field's
+        inclination turns into heading (``tan I`` times it), which heading-only updates
+        cannot remove either."""
+        sigma = self.config.mag_heading_bias_sigma_rad
+        if mag is None:
+            return sigma
+        up = accel / np.linalg.norm(accel)
+        vertical = float(np.dot(mag, up))
+        horizontal = float(np.linalg.norm(mag - vertical * up))
+        tilt_floor = float(np.max(self.noise.accel_bias_sigma_m_s2)) / self.gravity_m_s2
+        return math.hypot(sigma, abs(vertical) / max(horizontal, 1e-12) * tilt_floor)
 
     def _initial_state(self, q: FloatArray, stamp: float, P: FloatArray) -> NavInitialState:
         cfg, noise = self.config, self.noise
@@ -769,10 +820,9 @@ class Aligner:
                 "by the chi-square gate"
             )
             return
+        # The level from the accelerometer alone: the whole window's mean specific force.
+        nav.level(win.accel_sum / win.samples)
         P = np.array(nav.covariance)
-        if cfg.use_mag and cfg.mode == "full":
-            # The heading updates average the magnetometer's noise, not its systematic error.
-            P[8, 8] += self._mag_heading_sigma() ** 2
         self._finish(
             why,
             q=nav.q_enu_flu,
@@ -795,6 +845,15 @@ class Aligner:
         win = self._window
         assert win is not None
         cfg = self.config
+        gyro_bias_cov = np.array(P[em.GYRO_BIAS, em.GYRO_BIAS])
+        if not cfg.use_mag:
+            # With the heading chosen, the Earth rate is removed along a north that may be
+            # anywhere: the horizontal rate the filter took for bias is uncertain by the
+            # horizontal Earth rate (a unit vector of unknown azimuth times it: that
+            # variance on each body axis across the horizontal plane).
+            up = quat_to_dcm(q)[2]
+            horizontal = (earth.OMEGA_E * math.cos(cfg.lat_rad)) ** 2
+            gyro_bias_cov += horizontal * (np.eye(3) - np.outer(up, up))
         self.state = AlignmentState.ALIGNED
         self.result = AlignmentResult(
             status="aligned",
@@ -806,7 +865,7 @@ class Aligner:
             attitude_cov_rad2=np.array(P[em.ATT, em.ATT]),
             coarse_q_enu_flu=np.array(coarse_q, dtype=np.float64),
             gyro_bias_rad_s=np.array(gyro_bias, dtype=np.float64),
-            gyro_bias_cov=np.array(P[em.GYRO_BIAS, em.GYRO_BIAS]),
+            gyro_bias_cov=gyro_bias_cov,
             accel_bias_m_s2=np.array(accel_bias, dtype=np.float64),
             accel_bias_cov=np.array(P[em.ACCEL_BIAS, em.ACCEL_BIAS]),
             samples=win.samples,
@@ -815,6 +874,7 @@ class Aligner:
             lon_rad=cfg.lon_rad,
             h_m=cfg.h_m,
             declination_rad=cfg.declination_rad,
+            heading_reference="magnetic" if cfg.use_mag else "none",
         )
 
     def _fail(self, reason: str, bad_input: bool = False) -> None:

@@ -112,13 +112,15 @@ def feed_back(
     accel_bias: FloatArray,
     gyro_scale: FloatArray,
     accel_scale: FloatArray,
+    mag_bias: FloatArray,
 ) -> None:
-    """Apply the error state ``x`` (15 or 21) to the state arrays in place and zero it.
+    """Apply the error state ``x`` (16 or 22) to the state arrays in place and zero it.
 
     Position and velocity errors (``computed - true``) are subtracted, the position error
     in ENU metres converted with the radii of curvature at the current latitude; the
-    attitude is rotated by phi (:func:`rotate_by_phi`); residual biases and scale factors
-    (``true - estimated``) are added to the estimates.
+    attitude is rotated by phi (:func:`rotate_by_phi`); residual biases, scale factors and
+    the magnetic reference's error (``true - estimated``, ``mag_bias`` (1,)) are added to
+    the estimates.
     """
     lat, h = lla[0], lla[2]
     sl = math.sin(lat)
@@ -132,10 +134,12 @@ def feed_back(
         v[i] -= x[3 + i]
         gyro_bias[i] += x[9 + i]
         accel_bias[i] += x[12 + i]
-    if x.shape[0] == 21:
+    n = x.shape[0]
+    if n == 22:
         for i in range(3):
             gyro_scale[i] += x[15 + i]
             accel_scale[i] += x[18 + i]
+    mag_bias[0] += x[n - 1]
     q[0], q[1], q[2], q[3] = rotate_by_phi(q[0], q[1], q[2], q[3], x[6], x[7], x[8])
     x[:] = 0.0
 
@@ -144,6 +148,8 @@ def feed_back(
 def predict_discrete(P: FloatArray, Phi: FloatArray, Qd: FloatArray) -> None:
     """``P <- Phi P Phi^T + Qd`` in place, symmetrised."""
     n = P.shape[0]
+    if not (P.shape[1] == n and Phi.shape == P.shape and Qd.shape == P.shape):
+        raise ValueError("ekf.predict_discrete: P, Phi and Qd must have one square shape")
     X = np.empty((n, n))
     Y = np.empty((n, n))
     matmul(Phi, P, X)
@@ -159,6 +165,8 @@ def predict(P: FloatArray, F: FloatArray, Qc: FloatArray, T: float) -> None:
     """Propagate ``P`` in place over ``T`` seconds of the continuous model (F, Qc)
     (:func:`inalign_core.error_model.discretize_kernel`)."""
     n = P.shape[0]
+    if not (P.shape[1] == n and F.shape == P.shape and Qc.shape == P.shape):
+        raise ValueError("ekf.predict: P, F and Qc must have one square shape")
     Phi = np.empty((n, n))
     Qd = np.empty((n, n))
     discretize_kernel(F, Qc, T, Phi, Qd)
@@ -166,37 +174,37 @@ def predict(P: FloatArray, F: FloatArray, Qc: FloatArray, T: float) -> None:
 
 
 @kernel
-def update(
-    P: FloatArray,
-    x: FloatArray,
-    H: FloatArray,
-    R: FloatArray,
-    y: FloatArray,
-    M: FloatArray,
-    use_m: bool,
-    threshold: float,
-) -> tuple[int, float]:
-    """Gated Joseph-form update of ``P`` (n, n) and ``x`` (n,) in place.
-
-    ``H`` (m, n), ``R`` (m, m) and the innovation ``y`` (m,) for m of 1 to 3 (the
-    innovation is taken at ``x = 0``: the filter is reset after every accepted update);
-    ``M`` (n, m) the cross-covariance with the last prediction's noise when ``use_m``.
-    Returns the outcome (ACCEPTED, REJECTED by the gate ``threshold`` on the NIS, or
-    NOT_FINITE / NOT_POSITIVE_DEFINITE, which leave the filter unchanged too) and the NIS.
-    """
+def _innovation(
+    P: FloatArray, H: FloatArray, R: FloatArray, y: FloatArray, M: FloatArray, use_m: bool
+) -> tuple[int, FloatArray, FloatArray, FloatArray, FloatArray, float]:
+    """The innovation's statistics: (outcome, W = P H^T (+ M), S, S^-1, S^-1 y, NIS); the
+    outcome is ACCEPTED here unless y is not finite or S not positive definite."""
     n = P.shape[0]
     m = y.shape[0]
+    if not (
+        P.shape[1] == n
+        and 1 <= m <= 3
+        and H.shape[0] == m
+        and H.shape[1] == n
+        and R.shape[0] == m
+        and R.shape[1] == m
+        and M.shape[0] == n
+        and M.shape[1] == m
+    ):
+        raise ValueError("ekf: the shapes of P, H, R, y and M do not match")
+    W = np.zeros((n, m))
+    S = np.empty((m, m))
+    S_inv = np.empty((m, m))
+    S_inv_y = np.zeros(m)
     for a in range(m):
         if not math.isfinite(y[a]):
-            return NOT_FINITE, math.nan
-    W = np.zeros((n, m))
+            return NOT_FINITE, W, S, S_inv, S_inv_y, math.nan
     for a in range(m):
         for k in range(n):
             h = H[a, k]
             if h != 0.0:
                 for i in range(n):
                     W[i, a] += P[i, k] * h
-    S = np.empty((m, m))
     for a in range(m):
         for b in range(m):
             s = R[a, b]
@@ -217,15 +225,14 @@ def update(
         for i in range(n):
             for a in range(m):
                 W[i, a] += M[i, a]
-    S_inv = np.empty((m, m))
     if m == 1:
         if not S[0, 0] > 0.0:
-            return NOT_POSITIVE_DEFINITE, math.nan
+            return NOT_POSITIVE_DEFINITE, W, S, S_inv, S_inv_y, math.nan
         S_inv[0, 0] = 1.0 / S[0, 0]
     elif m == 2:
         det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
         if not (S[0, 0] > 0.0 and det > 0.0):
-            return NOT_POSITIVE_DEFINITE, math.nan
+            return NOT_POSITIVE_DEFINITE, W, S, S_inv, S_inv_y, math.nan
         S_inv[0, 0] = S[1, 1] / det
         S_inv[1, 1] = S[0, 0] / det
         S_inv[0, 1] = S_inv[1, 0] = -0.5 * (S[0, 1] + S[1, 0]) / det
@@ -238,7 +245,7 @@ def update(
         c02 = b_ * e_ - c_ * d_
         det = a_ * c00 + b_ * c01 + c_ * c02
         if not (a_ > 0.0 and a_ * d_ - b_ * b_ > 0.0 and det > 0.0):
-            return NOT_POSITIVE_DEFINITE, math.nan
+            return NOT_POSITIVE_DEFINITE, W, S, S_inv, S_inv_y, math.nan
         inv_det = 1.0 / det
         S_inv[0, 0] = c00 * inv_det
         S_inv[0, 1] = S_inv[1, 0] = c01 * inv_det
@@ -246,13 +253,58 @@ def update(
         S_inv[1, 1] = (a_ * f_ - c_ * c_) * inv_det
         S_inv[1, 2] = S_inv[2, 1] = (b_ * c_ - a_ * e_) * inv_det
         S_inv[2, 2] = (a_ * d_ - b_ * b_) * inv_det
-    S_inv_y = np.zeros(m)
     for a in range(m):
         for b in range(m):
             S_inv_y[a] += S_inv[a, b] * y[b]
     nis = 0.0
     for a in range(m):
         nis += y[a] * S_inv_y[a]
+    return ACCEPTED, W, S, S_inv, S_inv_y, nis
+
+
+@kernel
+def gate_outcome(
+    P: FloatArray, H: FloatArray, R: FloatArray, y: FloatArray, threshold: float
+) -> int:
+    """The gate of :func:`update` without the update: ACCEPTED, REJECTED (the NIS above
+    ``threshold``), NOT_FINITE or NOT_POSITIVE_DEFINITE; nothing is changed."""
+    outcome, _, _, _, _, nis = _innovation(P, H, R, y, np.zeros((P.shape[0], y.shape[0])), False)
+    if outcome == ACCEPTED and not nis <= threshold:
+        return REJECTED
+    return outcome
+
+
+@kernel
+def update(
+    P: FloatArray,
+    x: FloatArray,
+    H: FloatArray,
+    R: FloatArray,
+    y: FloatArray,
+    M: FloatArray,
+    use_m: bool,
+    threshold: float,
+    bias_gain: FloatArray,
+) -> tuple[int, float]:
+    """Gated Joseph-form update of ``P`` (n, n) and ``x`` (n,) in place.
+
+    ``H`` (m, n), ``R`` (m, m) and the innovation ``y`` (m,) for m of 1 to 3 (the
+    innovation is taken at ``x = 0``: the filter is reset after every accepted update);
+    ``M`` (n, m) the cross-covariance with the last prediction's noise when ``use_m``.
+    ``bias_gain`` (3, 3) multiplies the gain of the accelerometer-bias states: the identity
+    for the Kalman update, a projector to make some of their directions consider states
+    (the Schmidt-Kalman filter: not estimated, their covariance and correlations kept; the
+    Joseph form is the covariance of any gain). Returns the outcome (ACCEPTED, REJECTED by
+    the gate ``threshold`` on the NIS, or NOT_FINITE / NOT_POSITIVE_DEFINITE, which leave
+    the filter unchanged too) and the NIS.
+    """
+    n = P.shape[0]
+    m = y.shape[0]
+    if x.shape[0] != n or bias_gain.shape[0] != 3 or bias_gain.shape[1] != 3:
+        raise ValueError("ekf.update: x or bias_gain does not match P")
+    outcome, W, S, S_inv, _, nis = _innovation(P, H, R, y, M, use_m)
+    if outcome != ACCEPTED:
+        return outcome, nis
     if not nis <= threshold:
         return REJECTED, nis
     K = np.zeros((n, m))
@@ -260,8 +312,21 @@ def update(
         for a in range(m):
             for b in range(m):
                 K[i, a] += W[i, b] * S_inv[b, a]
-        for b in range(m):
-            x[i] += W[i, b] * S_inv_y[b]
+    if n >= 15:
+        Kb = np.empty((3, m))
+        for i in range(3):
+            for a in range(m):
+                Kb[i, a] = K[12 + i, a]
+        for i in range(3):
+            for a in range(m):
+                K[12 + i, a] = (
+                    bias_gain[i, 0] * Kb[0, a]
+                    + bias_gain[i, 1] * Kb[1, a]
+                    + (bias_gain[i, 2] * Kb[2, a])
+                )
+    for i in range(n):
+        for a in range(m):
+            x[i] += K[i, a] * y[a]
     KS = np.zeros((n, m))
     for i in range(n):
         for a in range(m):

@@ -1,4 +1,4 @@
-"""Continuous-time INS error model (ENU phi-angle, 15 or 21 states) and its discretisation.
+"""Continuous-time INS error model (ENU phi-angle, 16 or 22 states) and its discretisation.
 
 State vector (all in the local ENU navigation frame unless noted)
 ------------------------------------------------------------------
@@ -12,7 +12,13 @@ slice                 unit     meaning (``computed - true`` unless noted)
 ``ACCEL_BIAS`` 12:15  m/s^2    residual accelerometer bias in FLU, ``true - estimated``
 ``GYRO_SCALE`` 15:18  1        residual gyro scale factor (option), ``true - estimated``
 ``ACCEL_SCALE`` 18:21 1        residual accelerometer scale factor (option)
+``MAG_BIAS``  last    rad      the magnetic heading reference's residual error (unknown
+                               declination, residual iron), ``true - estimated``
 ====================  =======  ==========================================================
+
+The magnetic reference's error is a state so that heading updates, which it biases all the
+same way, cannot average it away: the heading can never be known better than the reference
+(a first-order Gauss-Markov process of its sigma and correlation time).
 
 With the sensor model ``measured = (1 + s) true + b + noise`` and the mechanization fed with
 ``corrected = (measured - b_est) / (1 + s_est)``, the residual bias and scale states give the
@@ -65,9 +71,11 @@ GYRO_BIAS = slice(9, 12)
 ACCEL_BIAS = slice(12, 15)
 GYRO_SCALE = slice(15, 18)
 ACCEL_SCALE = slice(18, 21)
-N_BASE = 15
+MAG_BIAS = -1
+"""Index of the magnetic reference's error: the last state."""
+N_BASE = 16
 """Number of states without scale factors."""
-N_WITH_SCALE = 21
+N_WITH_SCALE = 22
 """Number of states with gyro and accelerometer scale factors."""
 
 BiasModel = Literal["random_walk", "gauss_markov"]
@@ -175,7 +183,7 @@ class ErrorModel:
     noise : ProcessNoise
         Continuous-time sensor noise densities.
     scale_factors : bool
-        Append gyro and accelerometer scale-factor states (21 states instead of 15).
+        Append gyro and accelerometer scale-factor states (22 states instead of 16).
     bias_model : {"random_walk", "gauss_markov"}
         Dynamics of the residual-bias states. ``"gauss_markov"`` is the first-order
         Gauss-Markov process ``db' = -db / tau + w`` with ``E[w w] = 2 sigma^2 / tau``; its
@@ -188,15 +196,17 @@ class ErrorModel:
         ``2 sigma^2 / tau`` (plus the rate random walk) but drops the decay, i.e. the
         ``t << tau`` limit of the Gauss-Markov process added to a random constant: the
         unobservable bias components never fall below their prior.
+    mag_bias_sigma_rad, mag_bias_tau_s : the magnetic reference's error, a Gauss-Markov
+        process of this sigma and correlation time (``inf``: a random constant)
 
     Attributes
     ----------
-    n_states : 15 or 21
+    n_states : 16 or 22
     qc_const : (n, n) the attitude-free part of the noise density (bias and scale-factor
         driving noise), read-only
     gyro_white, accel_white : (3,) white-noise PSDs per body axis (ARW², VRW²), read-only
-    decay : (6,) decay rates of the gyro and accelerometer bias states, 1/s (zero for the
-        random-walk model), read-only
+    decay : (7,) decay rates of the gyro and accelerometer bias states (zero for the
+        random-walk model) and of the magnetic reference's error, 1/s, read-only
     """
 
     def __init__(
@@ -205,7 +215,13 @@ class ErrorModel:
         *,
         scale_factors: bool = False,
         bias_model: BiasModel = "random_walk",
+        mag_bias_sigma_rad: float = math.radians(2.0),
+        mag_bias_tau_s: float = math.inf,
     ) -> None:
+        if not (math.isfinite(mag_bias_sigma_rad) and mag_bias_sigma_rad >= 0.0):
+            raise ErrorModelError(f"mag_bias_sigma_rad must be >= 0, got {mag_bias_sigma_rad!r}")
+        if not mag_bias_tau_s > 0.0:
+            raise ErrorModelError(f"mag_bias_tau_s must be positive, got {mag_bias_tau_s!r}")
         if bias_model not in ("random_walk", "gauss_markov"):
             raise ErrorModelError(
                 f"bias_model must be 'random_walk' or 'gauss_markov', got {bias_model!r}"
@@ -223,11 +239,15 @@ class ErrorModel:
             _gm_driving_psd(noise.accel_bias_instability_m_s2, noise.accel_bias_tau_s)
             + noise.accel_rrw_m_s2_sqrt_s**2
         )
-        decay = np.zeros(6)
+        decay = np.zeros(7)
         if bias_model == "gauss_markov":
             decay[0:3] = -1.0 / noise.gyro_bias_tau_s
             decay[3:6] = -1.0 / noise.accel_bias_tau_s
         qc = np.zeros((n, n))
+        if math.isfinite(mag_bias_tau_s):
+            decay[6] = -1.0 / mag_bias_tau_s
+            qc[MAG_BIAS, MAG_BIAS] = 2.0 * mag_bias_sigma_rad**2 / mag_bias_tau_s
+        self.mag_bias_sigma_rad = float(mag_bias_sigma_rad)
         qc[GYRO_BIAS, GYRO_BIAS] = np.diag(gyro_bias_psd)
         qc[ACCEL_BIAS, ACCEL_BIAS] = np.diag(accel_bias_psd)
         if scale_factors:
@@ -385,10 +405,10 @@ def system_matrix(
     w_b: FloatArray,
     f_b: FloatArray,
 ) -> None:
-    """F of the phi-angle model into ``F`` (n, n; 15 or 21 states), every entry written.
+    """F of the phi-angle model into ``F`` (n, n; 16 or 22 states), every entry written.
 
     ``C`` (3, 3) the body-to-ENU attitude, ``f_n`` (3,) the specific force in ENU, ``v``
-    (3,) the velocity, ``lat``, ``h`` the position, ``decay`` (6,) the bias decay rates;
+    (3,) the velocity, ``lat``, ``h`` the position, ``decay`` (7,) the bias decay rates;
     with scale-factor states, ``w_b`` and ``f_b`` (3,) the body rate and specific force.
     The scalar entries are the matrix products of the module docstring written out.
     """
@@ -453,7 +473,8 @@ def system_matrix(
         for j in range(3):
             F[6 + i, 9 + j] = -C[i, j]
             F[3 + i, 12 + j] = C[i, j]
-    if n == 21:
+    F[n - 1, n - 1] = decay[6]
+    if n == 22:
         for i in range(3):
             for j in range(3):
                 F[6 + i, 15 + j] = -C[i, j] * w_b[j]

@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from inalign_core import earth, ekf
+from inalign_core import earth, ekf, rotation
 from inalign_core import error_model as em
 from inalign_core import navigation_kernel as nk
 from inalign_core.imu import NoiseModel
@@ -78,6 +78,13 @@ class NavInitialState:
     velocity_cov : (3, 3) ENU velocity covariance, (m/s)^2
     gyro_scale, accel_scale : (3,) scale-factor estimates (used with scale-factor states)
     gyro_scale_cov, accel_scale_cov : (3, 3) their covariances
+    heading_from_mag : the heading came from the magnetic reference, so that its error is
+        the reference's (the last state starts fully correlated with the yaw), not
+        independent of it
+    level_from_accel : the tilt came from the accelerometer, so that its error is the
+        bias across gravity over g: the tilt starts as correlated with the accelerometer
+        bias as their variances allow, and the zero-velocity updates, which see only
+        their sum, cannot shrink either
     covariance : optional full (n, n) covariance in the error-state order; when given it
         replaces the blocks above (keeps e.g. the tilt / accelerometer-bias correlation
         built up during alignment)
@@ -102,10 +109,13 @@ class NavInitialState:
     accel_scale: FloatArray = field(default_factory=lambda: np.zeros(3))
     gyro_scale_cov: FloatArray = field(default_factory=lambda: np.eye(3) * 1e-4)
     accel_scale_cov: FloatArray = field(default_factory=lambda: np.eye(3) * 1e-4)
+    heading_from_mag: bool = False
+    level_from_accel: bool = False
     covariance: FloatArray | None = None
 
-    def initial_covariance(self, n_states: int) -> FloatArray:
-        """The (n, n) initial error-state covariance."""
+    def initial_covariance(self, n_states: int, mag_bias_var: float) -> FloatArray:
+        """The (n, n) initial error-state covariance, ``mag_bias_var`` the variance of the
+        magnetic reference's error (rad²)."""
         if self.covariance is not None:
             P = np.asarray(self.covariance, dtype=np.float64)
             if P.shape != (n_states, n_states):
@@ -122,7 +132,45 @@ class NavInitialState:
         if n_states == em.N_WITH_SCALE:
             P[em.GYRO_SCALE, em.GYRO_SCALE] = _cov3(self.gyro_scale_cov, "gyro_scale_cov")
             P[em.ACCEL_SCALE, em.ACCEL_SCALE] = _cov3(self.accel_scale_cov, "accel_scale_cov")
+        if self.level_from_accel:
+            self._correlate_level(P)
+        P[em.MAG_BIAS, em.MAG_BIAS] = mag_bias_var
+        if self.heading_from_mag and mag_bias_var > 0.0:
+            # phi_U = -(the reference's error) + the rest: as correlated as the yaw variance
+            # allows (positive definite).
+            yaw_var = max(float(P[8, 8]), 0.0)
+            P[8, em.MAG_BIAS] = P[em.MAG_BIAS, 8] = -min(
+                mag_bias_var, 0.99 * math.sqrt(yaw_var * mag_bias_var)
+            )
         return P
+
+    def _correlate_level(self, P: FloatArray) -> None:
+        """The attitude / accelerometer-bias correlation of a level taken from the
+        accelerometer.
+
+        With the level at gravity's reaction, ``f^n x phi + C_nb b`` has no horizontal part:
+        ``phi_E = -(C_nb b)_N / g`` and ``phi_N = (C_nb b)_E / g``, i.e. ``tilt = A b``. The
+        tilt's cross-covariance is ``rho A P_b``, with the largest ``rho <= 1`` that keeps
+        the tilt's conditional variance positive; the yaw's follows from its regression on
+        the tilt (the Earth rate turns a tilt error into a yaw error), so the attitude's
+        conditional covariance stays positive definite.
+        """
+        C = rotation.quat_to_dcm(np.asarray(self.q_enu_flu, dtype=np.float64))
+        g = float(earth.gravity(self.lat_rad, self.h_m))
+        A = np.zeros((2, 3))
+        A[0] = -C[1] / g
+        A[1] = C[0] / g
+        P_b = P[em.ACCEL_BIAS, em.ACCEL_BIAS]
+        tilt = P[6:8, 6:8]
+        # rho^2 A P_b A^T <= tilt: rho^2 at most the smallest generalised eigenvalue.
+        L_inv = np.linalg.inv(np.linalg.cholesky(tilt))
+        ratio = float(np.linalg.eigvalsh(L_inv @ (A @ P_b @ A.T) @ L_inv.T)[-1])
+        rho = min(1.0, 0.999 / math.sqrt(ratio)) if ratio > 0.0 else 0.0
+        cross = np.zeros((3, 3))
+        cross[0:2] = rho * A @ P_b
+        cross[2] = P[8, 6:8] @ np.linalg.solve(tilt, cross[0:2])
+        P[em.ATT, em.ACCEL_BIAS] = cross
+        P[em.ACCEL_BIAS, em.ATT] = cross.T
 
 
 @dataclass(frozen=True)
@@ -152,10 +200,24 @@ class NavConfig:
         gyro reading in a ZARU, for vibration, rad/s
     mag_sigma_rad : heading measurement standard deviation, rad
     gate_probability : chi-square gate probability of each update
-    scale_factors : estimate gyro and accelerometer scale factors (21 states)
+    scale_factors : estimate gyro and accelerometer scale factors (22 states instead of 16)
     bias_model : "random_walk" or "gauss_markov" (see :class:`inalign_core.error_model.ErrorModel`)
     max_gap_s : a larger stamp step is a gap: not integrated, only the covariance grows
         (must exceed the sample interval: 0.2 s suits 100 Hz, not 5 Hz data)
+    mag_bias_sigma_rad, mag_bias_tau_s : the magnetic reference's own error (a Gauss-Markov
+        state: unknown declination, residual iron): heading updates cannot average it away
+    level_from_accel : updates leave the accelerometer bias across gravity as it is (a
+        consider state, the Schmidt-Kalman way: its covariance and correlations are kept,
+        its estimate not moved): for a static window, where that bias cannot be told from a
+        tilt, so that the level stays the accelerometer's and the bias keeps its prior
+    rest_check : before aiding a rest, test that its specific force is gravity's reaction
+        (gated like an update): a slow horizontal acceleration hardly changes ``|f|``, which
+        is all a static detector can see before the attitude is known
+    rest_accel_sigma_m_s2 : vibration allowed in that test, added to the white noise of
+        the interval's mean reading, m/s²
+    rest_recovery_s : a rest whose aiding has been refused this long (by that test or by
+        the zero-velocity gate) gets the velocity (and tilt) covariance reset to take it: a
+        gate never locks a rest out for good
     """
 
     filter_rate_hz: float = 100.0
@@ -174,9 +236,17 @@ class NavConfig:
     scale_factors: bool = False
     bias_model: em.BiasModel = "random_walk"
     max_gap_s: float = 0.2
+    mag_bias_sigma_rad: float = math.radians(2.0)
+    mag_bias_tau_s: float = 600.0
+    level_from_accel: bool = False
+    rest_check: bool = False
+    rest_accel_sigma_m_s2: float = 0.02
+    rest_recovery_s: float = 1.0
 
     def __post_init__(self) -> None:
         for name in (
+            "rest_accel_sigma_m_s2",
+            "rest_recovery_s",
             "filter_rate_hz",
             "mag_rate_hz",
             "zupt_sigma_m_s",
@@ -254,6 +324,9 @@ class NavStats:
     gaps : stamp steps longer than ``max_gap_s`` (not integrated)
     filter_steps : covariance propagations
     mag_unusable : magnetometer samples with no usable heading (field vertical or zero)
+    rest_refused : filter epochs at rest not aided because the specific force showed an
+        acceleration
+    recoveries : rests aided after the covariance was reset (``NavConfig.rest_recovery_s``)
     """
 
     samples: int = 0
@@ -263,6 +336,8 @@ class NavStats:
     gaps: int = 0
     filter_steps: int = 0
     mag_unusable: int = 0
+    rest_refused: int = 0
+    recoveries: int = 0
 
 
 def finite_rows(*arrays: FloatArray) -> npt.NDArray[np.bool_]:
@@ -324,10 +399,13 @@ class Navigator:
             em.ProcessNoise.from_noise_model(noise),
             scale_factors=cfg.scale_factors,
             bias_model=cfg.bias_model,
+            mag_bias_sigma_rad=cfg.mag_bias_sigma_rad,
+            mag_bias_tau_s=cfg.mag_bias_tau_s,
         )
         n = self.model.n_states
         try:
-            self._P = ekf.check_covariance(initial.initial_covariance(n), n)
+            P0 = initial.initial_covariance(n, cfg.mag_bias_sigma_rad**2)
+            self._P = ekf.check_covariance(P0, n)
         except ekf.EkfError as exc:
             raise NavigationError(f"initial covariance: {exc}") from None
         q0 = np.asarray(initial.q_enu_flu, dtype=np.float64)
@@ -368,6 +446,10 @@ class Navigator:
         p["zupt"] = cfg.zupt_when_static
         p["position_hold"] = cfg.position_hold_when_static
         p["use_mag"] = cfg.mag_heading
+        p["level_from_accel"] = cfg.level_from_accel
+        p["rest_check"] = cfg.rest_check
+        p["rest_accel_var"] = cfg.rest_accel_sigma_m_s2**2
+        p["recovery_s"] = cfg.rest_recovery_s
         p["zupt_var"] = cfg.zupt_sigma_m_s**2
         p["hold_var"] = cfg.position_hold_sigma_m**2
         p["zaru_floor_var"] = cfg.zaru_sigma_floor_rad_s**2
@@ -405,7 +487,7 @@ class Navigator:
 
     @property
     def n_states(self) -> int:
-        """Number of error states (15 or 21)."""
+        """Number of error states (16 or 22)."""
         return self.model.n_states
 
     @property
@@ -449,6 +531,11 @@ class Navigator:
         return np.array(self._state[0]["accel_scale"])
 
     @property
+    def mag_bias_rad(self) -> float:
+        """Current estimate of the magnetic reference's error, rad."""
+        return float(self._state[0]["mag_bias"][0])
+
+    @property
     def covariance(self) -> FloatArray:
         """Current error-state covariance, (n, n) (a copy)."""
         return self._P.copy()
@@ -475,6 +562,14 @@ class Navigator:
         """Updates rejected by the chi-square gate so far, per measurement that had any."""
         counts = self._state[0]["rejected"]
         return {name: int(c) for name, c in zip(nk.MEASUREMENTS, counts, strict=True) if c}
+
+    def level(self, mean_specific_force_m_s2: npt.ArrayLike) -> float:
+        """At the end of a static window: the level of its mean (calibrated) specific force
+        (:func:`~inalign_core.navigation_kernel.level`); returns the tilt taken, rad."""
+        f = np.asarray(mean_specific_force_m_s2, dtype=np.float64)
+        if f.shape != (3,) or not np.all(np.isfinite(f)) or not np.linalg.norm(f) > 0.0:
+            raise NavigationError(f"mean specific force must be 3 finite numbers, got {f}")
+        return float(nk.level(self._state, f))
 
     def count_before_start(self, samples: int) -> None:
         """Count samples a caller dropped as older than the start (``stats.before_start``)."""

@@ -21,12 +21,21 @@ import numpy as np
 
 from inalign_core import earth
 from inalign_core.aiding import (
+    gravity_reaction_kernel,
     magnetic_heading_kernel,
     position_hold_kernel,
     zero_angular_rate_kernel,
     zero_velocity_kernel,
 )
-from inalign_core.ekf import ACCEPTED, REJECTED, feed_back, predict, update
+from inalign_core.ekf import (
+    ACCEPTED,
+    REJECTED,
+    feed_back,
+    gate_outcome,
+    predict,
+    rotate_by_phi,
+    update,
+)
 from inalign_core.error_model import (
     gyro_noise_cross_covariance,
     matmul,
@@ -77,6 +86,7 @@ NAV_STATE = np.dtype(
         ("accel_bias", f8, 3),
         ("gyro_scale", f8, 3),
         ("accel_scale", f8, 3),
+        ("mag_bias", f8, 1),  # the magnetic reference's error, rad
         # the last sample taken (the trapezoidal increments need it)
         ("have_prev", np.bool_),
         ("prev_t", f8),
@@ -97,6 +107,7 @@ NAV_STATE = np.dtype(
         ("was_static", np.bool_),
         ("hold_lla", f8, 3),  # where the current rest began
         ("has_hold", np.bool_),
+        ("refused_s", f8),  # how long the current rest has gone without its aiding
         # the last epoch, whose covariance the outputs carry to the samples after it
         ("epoch_stamp", f8),
         ("epoch_dt", f8),  # the sample interval (the white gyro noise of the output rate)
@@ -112,6 +123,8 @@ NAV_STATE = np.dtype(
         ("gaps", np.int64),
         ("filter_steps", np.int64),
         ("mag_unusable", np.int64),
+        ("rest_refused", np.int64),  # epochs at rest whose specific force was not at rest
+        ("recoveries", np.int64),  # rests aided after their covariance was reset
         ("accepted", np.int64, 4),
         ("rejected", np.int64, 4),
         ("failure", np.int64),  # 0, or the outcome (ekf.NOT_FINITE, ...) that stopped it
@@ -132,6 +145,10 @@ NAV_PARAMS = np.dtype(
         ("position_hold", np.bool_),
         ("use_mag", np.bool_),
         ("hold_height", np.bool_),
+        ("level_from_accel", np.bool_),  # the bias across gravity a consider state
+        ("rest_check", np.bool_),  # test a rest's specific force before aiding it
+        ("rest_accel_var", f8),  # added to the mean reading's noise in that test, (m/s²)²
+        ("recovery_s", f8),  # a rest refused this long gets its covariance reset
         ("zupt_var", f8),
         ("hold_var", f8),
         ("zaru_floor_var", f8),
@@ -141,7 +158,7 @@ NAV_PARAMS = np.dtype(
         ("gate3", f8),
         ("gyro_white", f8, 3),  # white-noise PSDs, ARW² and VRW² per axis
         ("accel_white", f8, 3),
-        ("decay", f8, 6),  # bias decay rates (zero for random walks), 1/s
+        ("decay", f8, 7),  # bias decay rates (zero for random walks), 1/s
         ("origin_ecef", f8, 3),  # the ENU output frame
         ("c_ecef_enu", f8, (3, 3)),
     ]
@@ -194,6 +211,20 @@ def navigate(
     :data:`OUTPUT` record per sample. A failed update (``state['failure']`` set) stops the
     run at its sample.
     """
+    n = P.shape[0]
+    if not (
+        (n == 16 or n == 22)
+        and P.shape[1] == n
+        and qc_const.shape == P.shape
+        and F.shape == P.shape
+        and Qc.shape == P.shape
+        and series.shape[0] == 4
+        and series.shape[1] == 144
+        and out.shape[0] >= samples.shape[0]
+        and state.shape[0] == 1
+        and params.shape[0] == 1
+    ):
+        raise ValueError("navigate: the arrays do not have the Navigator's shapes")
     s = state[0]
     p = params[0]
     sd = s["sd"]
@@ -338,7 +369,7 @@ def _epoch(
             f_n[i] = sd["sf_enu"][i]
     w_b = np.zeros(3)
     f_b = np.zeros(3)
-    if n == 21:
+    if n == 22:
         if static:
             wi1, wi2 = _OMEGA_E * math.cos(lat), _OMEGA_E * math.sin(lat)
             for j in range(3):
@@ -376,36 +407,66 @@ def _epoch(
     no_cross = np.zeros((n, 3))
     ok = True
     if static:
-        if p["zaru"] and T_acc > 0.0:
+        w_corr = np.empty(3)
+        f_corr = np.empty(3)
+        for i in range(3):
+            w_corr[i] = (w_raw[i] - s["gyro_bias"][i]) / (1.0 + s["gyro_scale"][i])
+            f_corr[i] = (f_raw[i] - s["accel_bias"][i]) / (1.0 + s["accel_scale"][i])
+        g = f_n[2]
+        at_rest = True
+        if p["rest_check"] and T_acc > 0.0:
+            white = max(p["accel_white"][0], p["accel_white"][1], p["accel_white"][2])
+            variance = p["rest_accel_var"] + white / T_acc
+            gravity_reaction_kernel(f_corr, C_now, g, variance, H3, R3, y3)
+            at_rest = gate_outcome(P, H3, R3, y3, p["gate3"]) == ACCEPTED
+            if not at_rest:
+                s["rest_refused"] += 1
+        if not at_rest and s["refused_s"] + T >= p["recovery_s"]:
+            # The detector has said "rest" for too long while the specific force says
+            # otherwise: the tilt drifted beyond its covariance, which is reset to take it.
+            _recover(s, P, y3, g, True)
+            at_rest = True
+        aided = False
+        if at_rest and p["zaru"] and T_acc > 0.0:
             # First after the prediction: its noise is the gyro noise that drove the
             # attitude over the interval (the cross-covariance with the process noise).
-            w_corr = np.empty(3)
-            variance = np.empty(3)
+            variance3 = np.empty(3)
             for i in range(3):
-                w_corr[i] = (w_raw[i] - s["gyro_bias"][i]) / (1.0 + s["gyro_scale"][i])
-                variance[i] = p["gyro_white"][i] / T_acc + p["zaru_floor_var"]
-            zero_angular_rate_kernel(w_corr, C_now, lat, variance, H3, R3, y3)
+                variance3[i] = p["gyro_white"][i] / T_acc + p["zaru_floor_var"]
+            zero_angular_rate_kernel(w_corr, C_now, lat, variance3, H3, R3, y3)
             M = np.zeros((n, 3))
             with_cross = T_acc == T
             if with_cross:
                 gyro_noise_cross_covariance(M, F, C_mean, p["gyro_white"], T)
-            ok = _apply(s, P, x, H3, R3, y3, M, with_cross, p["gate3"], ZARU)
-        if ok and p["zupt"]:
+            ok = _apply(s, p, P, x, H3, R3, y3, M, with_cross, p["gate3"], ZARU)
+        if ok and at_rest and p["zupt"]:
             zero_velocity_kernel(sd["v"], p["zupt_var"], H3, R3, y3)
-            ok = _apply(s, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
-        if ok and p["position_hold"] and s["has_hold"]:
+            before = s["accepted"][ZUPT]
+            ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
+            aided = s["accepted"][ZUPT] > before
+            if ok and not aided and s["refused_s"] + T >= p["recovery_s"]:
+                # Its gate has refused this rest for too long: the velocity drifted beyond
+                # its covariance, which is reset to take it.
+                _recover(s, P, y3, g, False)
+                ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
+                aided = s["accepted"][ZUPT] > before
+        if ok and at_rest and p["position_hold"] and s["has_hold"]:
             offset = np.empty(3)
             _local_offset(sd["lla"], s["hold_lla"], offset)
             position_hold_kernel(offset, p["hold_var"], H3, R3, y3)
-            ok = _apply(s, P, x, H3, R3, y3, no_cross, False, p["gate3"], POSITION_HOLD)
+            ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], POSITION_HOLD)
+        s["refused_s"] = 0.0 if aided or not p["zupt"] else s["refused_s"] + T
+    else:
+        s["refused_s"] = 0.0
     if ok and use_mag:
         H1 = np.zeros((1, n))
         R1 = np.zeros((1, 1))
         y1 = np.zeros(1)
         C = np.empty((3, 3))
         dcm(sd["q"], C)
-        if magnetic_heading_kernel(s["mag"], C, p["declination"], p["mag_var"], H1, R1, y1):
-            ok = _apply(s, P, x, H1, R1, y1, np.zeros((n, 1)), False, p["gate1"], MAG_HEADING)
+        declination = p["declination"] + s["mag_bias"][0]
+        if magnetic_heading_kernel(s["mag"], C, declination, p["mag_var"], H1, R1, y1):
+            ok = _apply(s, p, P, x, H1, R1, y1, np.zeros((n, 1)), False, p["gate1"], MAG_HEADING)
         else:
             s["mag_unusable"] += 1
     if not ok:
@@ -423,8 +484,88 @@ def _epoch(
 
 
 @kernel
+def level(state: np.ndarray, f_mean: FloatArray) -> float:
+    """At the end of a static window: tilt the attitude so that the body's up axis is the
+    direction of the window's mean specific force ``f_mean`` (3,), calibrated, with the
+    bias estimate removed. Returns the tilt it took, rad.
+
+    For a unit at rest the whole window's mean is the best estimate of the level, and the
+    level is in the accelerometer alone (the bias across gravity is not estimated: a
+    consider state during alignment): the zero-velocity updates follow the attitude that
+    the gyro noise moves, with a memory shorter than the window. Only the tilt changes
+    (about the horizontal axes): the heading, the biases and the covariance stay.
+    """
+    s = state[0]
+    sd = s["sd"]
+    f = np.empty(3)
+    for i in range(3):
+        f[i] = (f_mean[i] - s["accel_bias"][i]) / (1.0 + s["accel_scale"][i])
+    C = np.empty((3, 3))
+    dcm(sd["q"], C)
+    t = np.empty(3)
+    for i in range(3):
+        t[i] = C[i, 0] * f[0] + C[i, 1] * f[1] + C[i, 2] * f[2]
+    norm = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+    # The rotation taking t (the specific force in ENU) to the up axis: about t x e_U.
+    ax, ay = t[1] / norm, -t[0] / norm
+    sin_angle = math.sqrt(ax * ax + ay * ay)
+    angle = math.atan2(sin_angle, t[2] / norm)
+    if sin_angle > 0.0:
+        q = sd["q"]
+        px, py = ax / sin_angle * angle, ay / sin_angle * angle
+        q[0], q[1], q[2], q[3] = rotate_by_phi(q[0], q[1], q[2], q[3], px, py, 0.0)
+        dcm(q, s["C_epoch"])
+    return angle
+
+
+@kernel
+def _bias_gain(s: np.void, p: np.void) -> FloatArray:
+    """The accelerometer-bias gain's factor (:func:`inalign_core.ekf.update`): with
+    ``level_from_accel`` the projector on the body's up axis (the bias across gravity is a
+    consider state), else the identity."""
+    G = np.eye(3)
+    if p["level_from_accel"]:
+        C = np.empty((3, 3))
+        dcm(s["sd"]["q"], C)
+        for i in range(3):
+            for j in range(3):
+                G[i, j] = C[2, i] * C[2, j]
+    return G
+
+
+@kernel
+def _recover(s: np.void, P: FloatArray, y: FloatArray, gravity: float, tilt: bool) -> None:
+    """Reset the covariance of what a refused rest shows to be off: the velocity (its
+    variance grown by its square) and, with ``tilt``, the tilt that the rest's specific-force
+    residual ``y`` (ENU) implies; their correlations go."""
+    n = P.shape[0]
+    v = s["sd"]["v"]
+    for i in range(3):
+        _reset_variance(P, 3 + i, v[i] * v[i] + P[3 + i, 3 + i])
+    if tilt:
+        tilt_n = y[0] / gravity  # y_E = -g phi_N
+        tilt_e = y[1] / gravity
+        _reset_variance(P, 6, tilt_e * tilt_e + P[6, 6])
+        _reset_variance(P, 7, tilt_n * tilt_n + P[7, 7])
+    for i in range(n):
+        for j in range(i + 1, n):
+            P[j, i] = P[i, j]
+    s["recoveries"] += 1
+
+
+@kernel
+def _reset_variance(P: FloatArray, i: int, variance: float) -> None:
+    """State i uncorrelated with the others, with this variance."""
+    for j in range(P.shape[0]):
+        P[i, j] = 0.0
+        P[j, i] = 0.0
+    P[i, i] = variance
+
+
+@kernel
 def _apply(
     s: np.void,
+    p: np.void,
     P: FloatArray,
     x: FloatArray,
     H: FloatArray,
@@ -437,7 +578,7 @@ def _apply(
 ) -> bool:
     """One gated update, counted, its estimate fed back; False (and ``s['failure']``) if
     it could not be made."""
-    outcome, _ = update(P, x, H, R, y, M, use_m, gate)
+    outcome, _ = update(P, x, H, R, y, M, use_m, gate, _bias_gain(s, p))
     if outcome == ACCEPTED:
         s["accepted"][which] += 1
         sd = s["sd"]
@@ -450,6 +591,7 @@ def _apply(
             s["accel_bias"],
             s["gyro_scale"],
             s["accel_scale"],
+            s["mag_bias"],
         )
         return True
     if outcome == REJECTED:

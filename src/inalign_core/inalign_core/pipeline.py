@@ -56,6 +56,9 @@ class NavSessionConfig:
     zupt_sigma_m_s: float = 0.01
     mag_sigma_rad: float = math.radians(3.0)
     mag_rate_hz: float = 1.0
+    mag_heading_bias_sigma_rad: float = math.radians(2.0)
+    mag_heading_bias_tau_s: float = 600.0
+    rest_recovery_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -69,6 +72,10 @@ class NavSessionConfig:
             zupt_when_static=aided,
             zaru_when_static=aided,
             position_hold_when_static=False,
+            rest_check=True,
+            rest_recovery_s=self.rest_recovery_s,
+            mag_bias_sigma_rad=self.mag_heading_bias_sigma_rad,
+            mag_bias_tau_s=self.mag_heading_bias_tau_s,
             mag_heading=aided and self.use_mag,
             mag_rate_hz=self.mag_rate_hz,
             declination_rad=self.declination_rad,

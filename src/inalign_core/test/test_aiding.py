@@ -107,17 +107,18 @@ def _mag_innovation(m_b: FloatArray, C_c: FloatArray, decl: float) -> float:
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_magnetic_heading_jacobian_matches_numerical_differentiation(seed: int) -> None:
+def test_magnetic_heading_corrects_heading_only_with_the_exact_yaw_derivative(seed: int) -> None:
     rng = np.random.default_rng(seed)
     decl = rng.uniform(-0.3, 0.3)
-    m_n = _field_enu(decl, rng.uniform(-1.2, 1.2))
+    incl = rng.uniform(-1.2, 1.2)
+    m_n = _field_enu(decl, incl)
     rpy = np.array([rng.uniform(-0.8, 0.8), rng.uniform(-0.8, 0.8), rng.uniform(-np.pi, np.pi)])
     C_true = rot.euler_to_dcm(rpy)
     m_b = C_true.T @ m_n + rng.normal(0.0, 1e-7, 3)
     # A computed attitude away from the truth, then left perturbations of it by -delta
-    # (what a phi error of +delta does): d innovation / d delta must equal H.
+    # (what a phi error of +delta does): d innovation / d delta, numerically.
     C0 = _computed(C_true, rng.normal(0.0, 0.05, 3))
-    H = aiding.magnetic_heading(m_b, C0, decl, 0.03).H[0, em.ATT]
+    meas = aiding.magnetic_heading(m_b, C0, decl, 0.03)
     step = 1e-6
     H_num = np.zeros(3)
     for i in range(3):
@@ -127,9 +128,25 @@ def test_magnetic_heading_jacobian_matches_numerical_differentiation(seed: int) 
             _mag_innovation(m_b, _computed(C0, d), decl)
             - _mag_innovation(m_b, _computed(C0, -d), decl)
         ) / (2 * step)
-    np.testing.assert_allclose(H, H_num, rtol=1e-6, atol=1e-9)
-    # Tilt couples into heading through the inclination: the tilt entries are not zero.
-    assert np.max(np.abs(H[:2])) > 1e-3
+    H = meas.H[0]
+    assert H[8] == pytest.approx(H_num[2], rel=1e-6)  # the yaw error's, exact
+    # Heading only: no tilt columns (the level is the accelerometer's), and the magnetic
+    # reference's error enters like the yaw.
+    np.testing.assert_array_equal(H[em.ATT][:2], 0.0)
+    assert H[em.MAG_BIAS] == -1.0 and np.count_nonzero(H) == 2
+    # The tilt does turn the projected field, by tan(I) per radian (I the field's dip in
+    # the computed frame): that share of the heading error is counted in the reference's
+    # sigma (alignment.Aligner), not fed to the tilt.
+    m = C0 @ m_b
+    assert np.linalg.norm(H_num[:2]) == pytest.approx(abs(m[2]) / np.hypot(m[0], m[1]), rel=1e-5)
+
+
+def test_the_reference_error_estimate_shifts_magnetic_north() -> None:
+    m_n = _field_enu(0.0, math.radians(60.0))
+    C = rot.euler_to_dcm(np.array([0.0, 0.0, 0.4]))
+    plain = aiding.magnetic_heading(C.T @ m_n, C, 0.0, 0.03)
+    shifted = aiding.magnetic_heading(C.T @ m_n, C, 0.0, 0.03, mag_bias_rad=0.02)
+    assert shifted.innovation[0] - plain.innovation[0] == pytest.approx(0.02, rel=1e-9)
 
 
 def test_magnetic_heading_refuses_a_vertical_field() -> None:

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
 from scipy import stats
 
+from inalign_core import earth
 from inalign_core.alignment import Aligner, AlignerConfig, AlignmentResult, AlignmentState
 from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.rotation import quat_conjugate, quat_multiply, quat_to_dcm, quat_to_rotvec
@@ -195,14 +197,46 @@ def test_missing_magnetometer_fails_when_heading_needs_it() -> None:
     assert "no magnetometer samples" in result.reason
 
 
-def test_without_magnetometer_heading_is_reported_unknown() -> None:
+@pytest.mark.parametrize("mode", ["coarse", "paper", "full"])
+@pytest.mark.parametrize("yaw_deg", [0.0, -35.0])
+def test_without_magnetometer_the_heading_is_a_frame(mode: str, yaw_deg: float) -> None:
     t, gyro, accel, _ = _static(10.0)
-    cfg = AlignerConfig(min_static_s=5.0, max_static_s=8.0, coarse_s=2.0, use_mag=False)
+    cfg = AlignerConfig(
+        mode=mode,
+        min_static_s=5.0,
+        max_static_s=8.0,
+        coarse_s=2.0,
+        use_mag=False,
+        initial_yaw_rad=math.radians(yaw_deg),
+    )
     aligner = Aligner(cfg)
     result = aligner.add(t, gyro, accel, None) or aligner.finish()
-    assert result.aligned
-    assert result.attitude_cov_rad2 is not None
-    assert math.sqrt(result.attitude_cov_rad2[2, 2]) > math.radians(90.0)
+    assert result.aligned and result.heading_reference == "none"
+    assert result.attitude_cov_rad2 is not None and result.gyro_bias_cov is not None
+    doc = result.to_dict()
+    attitude: Any = doc["attitude"]
+    assert doc["heading_reference"] == "none" and attitude["heading_deg"] is None
+    # The chosen yaw, held with no linearisation about an unknown one: its sigma is what
+    # the window's gyro drift allows (the vertical gyro bias, which paper mode does not
+    # estimate, over the window), not 180 deg.
+    yaw_sd = math.sqrt(result.attitude_cov_rad2[2, 2])
+    if mode == "paper":
+        assert result.window_end_s is not None and result.window_start_s is not None
+        duration = result.window_end_s - result.window_start_s
+        drift = float(NoiseModel.gx2().gyro_bias_sigma_rad_s[2]) * duration
+        assert attitude["yaw_deg"] == pytest.approx(yaw_deg, abs=math.degrees(3.0 * yaw_sd))
+        assert yaw_sd < 1.1 * drift
+    else:
+        assert attitude["yaw_deg"] == pytest.approx(yaw_deg, abs=0.05)
+        assert yaw_sd < math.radians(0.05)
+    # The Earth rate was removed along a chosen north: the horizontal gyro bias is uncertain
+    # by the horizontal Earth rate at least.
+    assert result.q_enu_flu is not None
+    up = quat_to_dcm(result.q_enu_flu)[2]
+    horizontal = np.eye(3) - np.outer(up, up)
+    w_n = earth.OMEGA_E * math.cos(cfg.lat_rad)
+    sd = np.sqrt(np.linalg.eigvalsh(horizontal @ result.gyro_bias_cov @ horizontal)[1:])
+    assert np.all(sd >= w_n)
 
 
 def test_accelerometer_in_g_instead_of_m_s2_is_bad_input() -> None:

@@ -30,7 +30,7 @@ def _update(
     """One update of P (in place) by the compiled kernel; its outcome, NIS and the estimate."""
     x = np.zeros(P.shape[0])
     cross = np.zeros((P.shape[0], z.shape[0])) if M is None else M
-    outcome, nis = ekf.update(P, x, H, R, z, cross, M is not None, gate)
+    outcome, nis = ekf.update(P, x, H, R, z, cross, M is not None, gate, np.eye(3))
     return outcome, nis, x
 
 
@@ -157,7 +157,9 @@ def test_feed_back_restores_the_true_state_from_a_known_error(n: int) -> None:
     sg, sa = sg_true.copy(), sa_true.copy()
     if n == em.N_WITH_SCALE:
         sg, sa = sg_true - x[em.GYRO_SCALE], sa_true - x[em.ACCEL_SCALE]
-    ekf.feed_back(x, q, v, lla, bg, ba, sg, sa)
+    x[em.MAG_BIAS] = 0.01
+    mag_bias = np.array([0.03 - 0.01])
+    ekf.feed_back(x, q, v, lla, bg, ba, sg, sa, mag_bias)
     np.testing.assert_allclose(rot.quat_to_dcm(q), rot.quat_to_dcm(q_true), atol=1e-14)
     np.testing.assert_allclose(v, v_true, atol=1e-15)
     enu = earth.lla_to_enu(lla, np.array([lat, lon, h]))
@@ -166,6 +168,7 @@ def test_feed_back_restores_the_true_state_from_a_known_error(n: int) -> None:
     np.testing.assert_allclose(ba, ba_true, atol=1e-16)
     np.testing.assert_allclose(sg, sg_true, atol=1e-18)
     np.testing.assert_allclose(sa, sa_true, atol=1e-18)
+    assert mag_bias[0] == pytest.approx(0.03, abs=1e-17)
     np.testing.assert_array_equal(x, 0.0)  # the error state is zeroed after the feedback
 
 
@@ -186,6 +189,7 @@ def test_covariance_stays_symmetric_positive_definite_over_a_million_steps() -> 
             np.array([1e-4, 1e-4, 1e-2]),
             noise.gyro_bias_sigma_rad_s**2,
             noise.accel_bias_sigma_m_s2**2,
+            [math.radians(2.0) ** 2],
         ]
     )
     zupt = aiding.zero_velocity(np.zeros(3), 0.01)

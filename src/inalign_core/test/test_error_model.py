@@ -157,9 +157,12 @@ def _realistic_pair(moving: bool) -> tuple[FloatArray, FloatArray]:
 
 
 def _max_rel_q_error(Qa: FloatArray, Qb: FloatArray) -> float:
-    """Largest error of Qa against Qb, each entry relative to sqrt(Qb_ii Qb_jj)."""
+    """Largest error of Qa against Qb, each entry relative to sqrt(Qb_ii Qb_jj) (states with
+    no noise, zero in both, left out)."""
     d = np.sqrt(np.outer(np.diag(Qb), np.diag(Qb)))
-    return float(np.max(np.abs(Qa - Qb) / d))
+    driven = d > 0.0
+    assert np.all(Qa[~driven] == Qb[~driven])
+    return float(np.max(np.abs(Qa - Qb)[driven] / d[driven]))
 
 
 @pytest.mark.parametrize("moving", [False, True])
@@ -354,6 +357,7 @@ def test_predicted_errors_match_a_monte_carlo_of_the_nonlinear_strapdown() -> No
             att_sd**2,
             np.full(3, sigma_bg**2),
             np.full(3, sigma_ba**2),
+            [1e-4],
         ]
     )
     for _ in range(int(duration)):

@@ -7,7 +7,7 @@ import math
 import os
 import subprocess
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -246,7 +246,7 @@ def test_flipped_attitude_feedback_sign_makes_the_alignment_fail() -> None:
     assert _leveling_error_deg("flipped", env={"NUMBA_DISABLE_JIT": "1"}) > 1.0
 
 
-def test_magnetometer_heading_aligns_yaw_and_keeps_the_tilt_coupling() -> None:
+def test_magnetometer_heading_aligns_yaw_to_the_reference_and_leaves_the_tilt() -> None:
     noise = NoiseModel.gx2()
     rng = np.random.default_rng(2)
     decl, incl = math.radians(4.0), math.radians(62.0)
@@ -259,26 +259,37 @@ def test_magnetometer_heading_aligns_yaw_and_keeps_the_tilt_coupling() -> None:
         mag_noise_t=2e-7,
     )
     init = _initial(noise, phi0=np.radians([0.5, -0.5, 12.0]), att_sd=np.radians([2.0, 2.0, 20.0]))
-    cfg = nav.NavConfig(declination_rad=decl, mag_sigma_rad=math.radians(2.0))
-    navigator = nav.Navigator(init, noise, cfg)
-    out = navigator.process(
-        data.stamps, data.gyro, data.accel, data.mag, np.ones(len(data.stamps), bool)
+    # The reference's error a random constant here (a Gauss-Markov one drifts, and its
+    # increments, seen by the readings, say a little about its value).
+    reference = math.radians(2.0)
+    cfg = nav.NavConfig(
+        declination_rad=decl,
+        mag_sigma_rad=math.radians(2.0),
+        mag_bias_sigma_rad=reference,
+        mag_bias_tau_s=math.inf,
     )
+    navigator = nav.Navigator(init, noise, cfg)
+    static = np.ones(len(data.stamps), bool)
+    out = navigator.process(data.stamps, data.gyro, data.accel, data.mag, static)
     yaw_err = _phi_error(Q_TRUE, out.q_enu_flu[-1])[2]
     yaw_sd = math.sqrt(out.pose_cov[-1][5, 5])
     assert abs(yaw_err) < 3.0 * yaw_sd
     assert navigator.accepted["mag_heading"] == pytest.approx(300, abs=2)
-    # A tilt error about north turns the field's dip into a heading error (tan I times
-    # the tilt): the unobservable bias/g tilt floor sets the heading floor, not the 300
-    # magnetometer readings (which alone would give 2 deg / sqrt(300) = 0.12 deg).
-    g = float(earth.gravity(LAT, H))
-    tilt_floor = noise.accel_bias_sigma_m_s2[0] / g
-    assert 0.9 * math.tan(incl) * tilt_floor < yaw_sd < 1.3 * math.tan(incl) * tilt_floor
+    # 300 readings alone would give 2 deg / sqrt(300) = 0.12 deg: the magnetic reference's
+    # own error, which every reading shares, is the floor (less the little the Earth rate
+    # tells of a 20 deg heading error through the tilt in 30 s).
+    assert 0.99 * reference < yaw_sd < 1.05 * reference
+    # The updates correct the heading only: the tilt is that of the same run without them.
+    blind = nav.Navigator(init, noise, cfg)
+    out_blind = blind.process(data.stamps, data.gyro, data.accel, None, static)
+    tilt = _phi_error(Q_TRUE, out.q_enu_flu[-1])[:2]
+    tilt_blind = _phi_error(Q_TRUE, out_blind.q_enu_flu[-1])[:2]
+    # (The 12 deg the readings take out of the heading turn the tilt a little through
+    # the Earth rate.)
+    np.testing.assert_allclose(tilt, tilt_blind, atol=math.radians(0.01))
     # Without the declination the heading is off by it.
-    wrong = nav.Navigator(init, noise, nav.NavConfig(mag_sigma_rad=math.radians(2.0)))
-    out_wrong = wrong.process(
-        data.stamps, data.gyro, data.accel, data.mag, np.ones(len(data.stamps), bool)
-    )
+    wrong = nav.Navigator(init, noise, replace(cfg, declination_rad=0.0))
+    out_wrong = wrong.process(data.stamps, data.gyro, data.accel, data.mag, static)
     assert _phi_error(Q_TRUE, out_wrong.q_enu_flu[-1])[2] == pytest.approx(-decl, abs=3.0 * yaw_sd)
 
 
@@ -296,8 +307,8 @@ def test_closed_loop_static_alignment_matches_a_200_run_monte_carlo() -> None:
     runs, rate = 200, 10.0
     att_sd = np.radians([1.0, 1.0, 5.0])
     cfg = nav.NavConfig(filter_rate_hz=1.0, max_gap_s=0.5)
-    errors = np.zeros((runs, 15))
-    variances = np.zeros((runs, 15))
+    errors = np.zeros((runs, em.N_BASE))
+    variances = np.zeros((runs, em.N_BASE))
     for run in range(runs):
         bg = rng.normal(0.0, noise.gyro_bias_sigma_rad_s)
         ba = rng.normal(0.0, noise.accel_bias_sigma_m_s2)
@@ -313,6 +324,7 @@ def test_closed_loop_static_alignment_matches_a_200_run_monte_carlo() -> None:
             _phi_error(Q_TRUE, out.q_enu_flu[-1]),
             navigator.gyro_bias_rad_s - bg,
             navigator.accel_bias_m_s2 - ba,
+            navigator.mag_bias_rad,  # no magnetometer: never observed
         ]
         variances[run] = np.diag(navigator.covariance)
     ratio = np.sqrt(np.mean(errors**2, axis=0) / np.mean(variances, axis=0))

@@ -23,6 +23,8 @@
     zupt_sigma_m_s: 0.01  # zero-velocity update sigma, m/s
     mag_sigma_deg: 3.0  # magnetometer heading sigma per update, deg
     mag_rate_hz: 1.0  # magnetometer heading updates per second
+    mag_heading_bias_sigma_deg: 2.0  # how far the magnetic reference itself may be off (residual iron, declination), deg
+    mag_heading_bias_tau_s: 600.0  # correlation time of that error (it drifts as the unit moves and turns), s
     gyro_arw_deg_sqrt_h: [3.5, 3.5, 3.5]  # gyro angle random walk, deg/sqrt(h)
     gyro_bias_instability_deg_h: [20.0, 20.0, 20.0]  # gyro bias instability (Gauss-Markov sigma), deg/h
     gyro_bias_tau_s: [300.0, 300.0, 300.0]  # gyro bias correlation time, s
@@ -54,7 +56,7 @@ alignment_node:
     motion_gap_s: 0.25  # brief motion bridged inside a rest, s
     max_gap_s: 0.2  # a longer step between stamps is a gap in the data, s
     position_hold_sigma_m: 0.01  # position hold sigma during alignment, m
-    mag_heading_bias_sigma_deg: 2.0  # how far the magnetic reference itself may be off (calibration residual), deg
+    initial_yaw_deg: 0.0  # without a magnetometer: the ENU yaw odom starts with (0: x east), deg
 strapdown_node:
   ros__parameters:
     mounting_rpy_deg: [0.0, 0.0, 0.0]  # roll, pitch, yaw of imu_link in base_link (REP-103), deg
@@ -62,3 +64,4 @@ strapdown_node:
     base_frame_id: base_link  # child frame of odometry/ins
     buffer_s: 10.0  # IMU samples kept while waiting for a result, s
     moving_filter_rate_hz: 10.0  # covariance propagation rate while moving (filter_rate_hz applies at rest), Hz
+    rest_recovery_s: 1.0  # a rest refused its aiding this long gets the covariance reset to take it, s

@@ -144,10 +144,15 @@ class AlignmentNode(Node):
         self.pub_pose.publish(pose)
         doc = result.to_dict()
         att: Any = doc["attitude"]
+        heading = (
+            f"heading {att['heading_deg']:.2f}°"
+            if att["heading_deg"] is not None
+            else "the heading chosen: no magnetometer"
+        )
         logger.info(
             f"aligned ({result.reason}): roll {att['roll_deg']:.3f}°, pitch "
-            f"{att['pitch_deg']:.3f}°, yaw {att['yaw_deg']:.3f}° (heading "
-            f"{att['heading_deg']:.2f}°), stddev {fmt3(att['stddev_deg'], 3)}°"
+            f"{att['pitch_deg']:.3f}°, yaw {att['yaw_deg']:.3f}° ({heading}), stddev "
+            f"{fmt3(att['stddev_deg'], 3)}°"
         )
         self.publish_diagnostics()
 

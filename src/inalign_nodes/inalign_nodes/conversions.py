@@ -69,8 +69,10 @@ def result_from_row(
     h_m: float,
     rate_hz: float = 0.0,
     declination_rad: float = 0.0,
+    heading_reference: str = "magnetic",
 ) -> AlignmentResult:
-    """An aligned result from an `alignment/result` bundle (what the strapdown node gets)."""
+    """An aligned result from an `alignment/result` bundle (what the strapdown node gets);
+    ``heading_reference`` "none" when the alignment chose the heading (no magnetometer)."""
     r = np.asarray(row, dtype=np.float64).reshape(IMU_DOUBLES)
     q = quat_from_xyzw(r[0:4])
     return AlignmentResult(
@@ -90,6 +92,7 @@ def result_from_row(
         lon_rad=lon_rad,
         h_m=h_m,
         declination_rad=declination_rad,
+        heading_reference=heading_reference,
     )
 
 

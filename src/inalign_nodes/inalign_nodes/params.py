@@ -166,6 +166,20 @@ COMMON_PARAMS = (
     ParamSpec("zupt_sigma_m_s", 0.01, "zero-velocity update sigma, m/s", 1e-6, 10.0),
     ParamSpec("mag_sigma_deg", 3.0, "magnetometer heading sigma per update, deg", 0.01, 90.0),
     ParamSpec("mag_rate_hz", 1.0, "magnetometer heading updates per second", 0.01, 100.0),
+    ParamSpec(
+        "mag_heading_bias_sigma_deg",
+        2.0,
+        "how far the magnetic reference itself may be off (residual iron, declination), deg",
+        0.01,
+        180.0,
+    ),
+    ParamSpec(
+        "mag_heading_bias_tau_s",
+        600.0,
+        "correlation time of that error (it drifts as the unit moves and turns), s",
+        1.0,
+        1e9,
+    ),
     *NOISE_PARAMS,
 )
 
@@ -182,11 +196,11 @@ ALIGNMENT_PARAMS = (
         "position_hold_sigma_m", 0.01, "position hold sigma during alignment, m", 1e-6, 100.0
     ),
     ParamSpec(
-        "mag_heading_bias_sigma_deg",
-        2.0,
-        "how far the magnetic reference itself may be off (calibration residual), deg",
+        "initial_yaw_deg",
         0.0,
-        180.0,
+        "without a magnetometer: the ENU yaw odom starts with (0: x east), deg",
+        -360.0,
+        360.0,
     ),
 )
 
@@ -208,6 +222,13 @@ STRAPDOWN_PARAMS = (
         "covariance propagation rate while moving (filter_rate_hz applies at rest), Hz",
         0.1,
         1000.0,
+    ),
+    ParamSpec(
+        "rest_recovery_s",
+        1.0,
+        "a rest refused its aiding this long gets the covariance reset to take it, s",
+        0.01,
+        3600.0,
     ),
 )
 
@@ -444,6 +465,8 @@ def aligner_config(values: Mapping[str, Any]) -> AlignerConfig:
         mag_sigma_rad=math.radians(values["mag_sigma_deg"]),
         mag_rate_hz=values["mag_rate_hz"],
         mag_heading_bias_sigma_rad=math.radians(values["mag_heading_bias_sigma_deg"]),
+        mag_heading_bias_tau_s=values["mag_heading_bias_tau_s"],
+        initial_yaw_rad=math.radians(values["initial_yaw_deg"]),
     )
 
 
@@ -464,4 +487,7 @@ def nav_session_config(values: Mapping[str, Any]) -> NavSessionConfig:
         zupt_sigma_m_s=values["zupt_sigma_m_s"],
         mag_sigma_rad=math.radians(values["mag_sigma_deg"]),
         mag_rate_hz=values["mag_rate_hz"],
+        mag_heading_bias_sigma_rad=math.radians(values["mag_heading_bias_sigma_deg"]),
+        mag_heading_bias_tau_s=values["mag_heading_bias_tau_s"],
+        rest_recovery_s=values["rest_recovery_s"],
     )

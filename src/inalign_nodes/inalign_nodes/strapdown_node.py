@@ -193,6 +193,7 @@ class StrapdownNode(Node):
             v["height_m"],
             rate_hz=self.rate.rate_hz or 0.0,
             declination_rad=math.radians(v["declination_deg"]),
+            heading_reference="magnetic" if v["use_mag"] else "none",
         )
         try:
             self.session = NavigationSession(result, self.noise, self.calibration, self.config)
