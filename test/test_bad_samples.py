@@ -251,6 +251,23 @@ def test_a_gap_in_the_data_fails_alignment_with_its_reason_and_publishes_nothing
     assert harness.results == [], "a failed alignment published a result"
 
 
+def test_a_rest_lost_to_a_noise_model_that_does_not_fit_says_so_in_the_diagnostics(
+    harness: Harness,
+) -> None:
+    # The node's GX2 model against a unit with a ten times quieter gyro and twice the
+    # accelerometer noise: the detector loses the rest with nothing moving.
+    clean = _rest()
+    w0, f0 = clean.w.mean(axis=0), clean.f.mean(axis=0)
+    unit = Samples(clean.t, w0 + 0.1 * (clean.w - w0), f0 + 2.0 * (clean.f - f0), clean.m)
+    harness.feed(unit)
+    status, values = harness.status(harness.alignment)
+    expected = _reference(_consumed(unit))
+    assert values["state"] == "failed" and expected.status == "failed"
+    assert "`inalign allan` on a recording of it at rest" in expected.reason
+    assert status.message == f"failed: {expected.reason}"
+    assert values["reason"] == expected.reason
+
+
 def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
     harness: Harness,
 ) -> None:

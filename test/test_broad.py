@@ -108,3 +108,19 @@ def test_the_report_of_fast_rotations_shows_no_euler_jumps(
     angle = np.degrees(2.0 * np.arccos(dot))
     assert error.shape[0] > 10_000
     np.testing.assert_allclose(np.linalg.norm(error, axis=1), angle, atol=1e-3)
+
+
+def test_with_the_default_gx2_noise_trial_05_fails_saying_the_noise_model_may_not_fit(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Against the GX2 model this IMU's gyro is far quieter and its accelerometer noisier:
+    # the detector loses the first rest within seconds, with nothing moving.
+    bag = shared_data("real", "broad", TRIALS[0])
+    out = tmp_path / "out"
+    assert cli.main(["replay", str(bag), "-o", str(out)]) == 2
+    reason = json.loads((out / "alignment.json").read_text())["reason"]
+    assert reason.startswith("motion detected at ") and "at least 10 s needed" in reason
+    assert "; the samples there look static, but noisier than the noise model" in reason
+    assert "accelerometer:" in reason and "gyro:" not in reason
+    assert "`inalign allan` on a recording of it at rest" in reason
+    assert f"failed: {reason}; " in capsys.readouterr().out

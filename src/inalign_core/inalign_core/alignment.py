@@ -351,6 +351,78 @@ def compass_heading_deg(yaw_enu_deg: float) -> float:
     return (90.0 - yaw_enu_deg) % 360.0
 
 
+# noise_model_hint: bounds, per axis, of a rate about zero and of a specific force about
+# its mean that hold no motion a hand makes gently (an IMU held still by hand stays inside
+# them, the start of a swing or of a drive leaves them).
+QUIET_GYRO_RAD_S = math.radians(2.0)
+QUIET_ACCEL_M_S2 = 0.15
+# White noise has its one-sample Allan variance as its variance; motion, slow next to the
+# sample rate, adds far more to the variance. At rest the ratio scatters about 1 as
+# 1/sqrt(N): with fewer than HINT_MIN_SAMPLES samples it crosses this too often to say much.
+WHITE_VARIANCE_RATIO = 2.0
+HINT_MIN_SAMPLES = 20
+# The detector's threshold is a few tens of percent above the statistic's mean at rest: with
+# twice the variance the model gives, one sensor alone keeps most windows at rest above it.
+NOISY_VARIANCE_RATIO = 2.0
+
+
+def noise_model_hint(
+    gyro_rad_s: npt.ArrayLike, accel_m_s2: npt.ArrayLike, noise: NoiseModel, rate_hz: float
+) -> str:
+    """What to add to the reason when the static detector ends a rest on samples that look static.
+
+    The samples look static by a plain test that needs no noise model: on every axis the
+    variance is at most :data:`WHITE_VARIANCE_RATIO` times the one-sample Allan variance
+    (half the mean squared difference of successive samples: white noise and nothing
+    slower), the rate stays within :data:`QUIET_GYRO_RAD_S` of zero (RMS; a steady turn has
+    no variance) and the specific force within :data:`QUIET_ACCEL_M_S2` of its mean (RMS).
+    The one-sample Allan variance is also what the noise model predicts for one sample
+    (ARW² · rate, VRW² · rate, the detector's σ²) and what smooth motion hardly changes: if
+    it is above :data:`NOISY_VARIANCE_RATIO` times that for the gyro or the accelerometer
+    (sums over the axes), the model rather than motion is the likely cause.
+
+    Parameters
+    ----------
+    gyro_rad_s, accel_m_s2 : (N, 3) calibrated samples of the windows the detector rejected,
+        rad/s, m/s²
+    noise : the noise model the detector was built from
+    rate_hz : the IMU rate, Hz
+
+    Returns
+    -------
+    str, "" or a clause for the end of the reason ("; ...")
+    """
+    w = np.asarray(gyro_rad_s, dtype=np.float64).reshape(-1, 3)
+    f = np.asarray(accel_m_s2, dtype=np.float64).reshape(-1, 3)
+    if w.shape[0] < HINT_MIN_SAMPLES or not rate_hz > 0.0:
+        return ""
+    # The rate about zero (a steady turn has no variance), the specific force about its mean.
+    if np.any(np.mean(w**2, axis=0) > QUIET_GYRO_RAD_S**2):
+        return ""
+    if np.any(f.var(axis=0) > QUIET_ACCEL_M_S2**2):
+        return ""
+    sensors = (
+        ("gyro", w, noise.gyro_arw_rad_sqrt_s, "gyro_arw_deg_sqrt_h"),
+        ("accelerometer", f, noise.accel_vrw_m_s_sqrt_s, "accel_vrw_m_s_sqrt_h"),
+    )
+    noisier = []
+    for name, x, random_walk, parameter in sensors:
+        white = 0.5 * np.mean(np.diff(x, axis=0) ** 2, axis=0)
+        if np.any(x.var(axis=0, ddof=1) > WHITE_VARIANCE_RATIO * white):
+            return ""
+        model = float(np.sum(np.asarray(random_walk) ** 2)) * rate_hz
+        if model > 0.0 and float(np.sum(white)) > NOISY_VARIANCE_RATIO * model:
+            ratio = float(np.sum(white)) / model
+            noisier.append(f"{name}: {ratio:.1f} times the variance {parameter} gives")
+    if not noisier:
+        return ""
+    return (
+        f"; the samples there look static, but noisier than the noise model ({'; '.join(noisier)})"
+        ": the model may not fit this IMU; `inalign allan` on a recording of it at rest writes "
+        "one (noise.yaml, for --params or --params-file)"
+    )
+
+
 @dataclass
 class _Window:
     """Samples committed to the static window so far."""
@@ -749,6 +821,7 @@ class Aligner:
             if self.state is not AlignmentState.FAILED:
                 self._fail(
                     f"{why} after {duration:.2f} s of rest; at least {cfg.min_static_s:g} s needed"
+                    + self._rejected_rest_hint()
                 )
             return
         if cfg.mode == "coarse":
@@ -781,6 +854,14 @@ class Aligner:
             accel_bias=nav.accel_bias_m_s2,
             coarse_q=self._coarse_q,
         )
+
+    def _rejected_rest_hint(self) -> str:
+        """:func:`noise_model_hint` on the windows the detector is rejecting, if it is."""
+        if self._quiet_lost_at is None:
+            return ""
+        rows = self._lag
+        gyro, accel = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+        return noise_model_hint(gyro, accel, self.noise, self.rate_hz)
 
     def _finish(
         self,
