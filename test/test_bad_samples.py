@@ -8,7 +8,9 @@ backwards, a gap, or no magnetometer at all.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
+import types
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -389,3 +391,47 @@ def test_imu_data_is_built_only_while_somebody_subscribes(
     assert h.spin_until(lambda: len(received) == later.t.shape[0])
     assert sum(built) == later.t.shape[0]
     assert received[0].header.frame_id == "imu_link"
+
+
+def test_each_odometry_pose_goes_to_tf2_ros_with_its_stamp_even_with_nobody_on_odometry(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    sent: list[Any] = []
+
+    class Broadcaster:  # tf2_ros.TransformBroadcaster's interface
+        def __init__(self, node: Node) -> None:
+            self.node = node
+
+        def sendTransform(self, transforms: list[Any]) -> None:
+            sent.extend(transforms)
+
+    fake = types.ModuleType("tf2_ros")
+    fake.TransformBroadcaster = Broadcaster  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "tf2_ros", fake)
+    h = Harness(strapdown=True)
+    try:
+        strapdown = h.strapdown
+        assert strapdown is not None and strapdown.tf is not None
+        rest = _rest(8.0)
+        h.feed(rest.take(rest.t < T0 + 5.0))
+        assert h.spin_until(lambda: bool(h.odometry)), "no navigation"
+        assert h.spin_until(lambda: len(h.odometry) == len(sent))
+        for message, transform in zip(h.odometry, sent, strict=True):
+            assert transform.header == message.header
+            assert transform.child_frame_id == message.child_frame_id == "base_link"
+            p, t = message.pose.pose.position, transform.transform.translation
+            q, r = message.pose.pose.orientation, transform.transform.rotation
+            assert (t.x, t.y, t.z, r.x, r.y, r.z, r.w) == (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+        # tf consumers do not subscribe to odometry/ins: the transforms go on without it.
+        (odometry,) = [s for s in h.feeder.subscriptions if s.topic_name == "/odometry/ins"]
+        h.feeder.destroy_subscription(odometry)
+        assert h.spin_until(lambda: strapdown.pub_odom.get_subscription_count() == 0)
+        before, published = len(sent), strapdown.published
+        later = rest.take(rest.t >= T0 + 5.0)
+        h.feed(later)
+        assert len(sent) - before == later.t.shape[0]
+        assert strapdown.published == published
+        _, values = h.status(strapdown)
+        assert values["transforms_broadcast"] == str(len(sent))
+    finally:
+        h.close()

@@ -60,5 +60,6 @@ strapdown_node:
     mounting_rpy_deg: [0.0, 0.0, 0.0]  # roll, pitch, yaw of imu_link in base_link (REP-103), deg
     odom_frame_id: odom  # frame of odometry/ins
     base_frame_id: base_link  # child frame of odometry/ins
+    publish_tf: true  # broadcast odom_frame_id -> base_frame_id on /tf with each odometry/ins pose (tf2_ros)
     buffer_s: 10.0  # IMU samples kept while waiting for a result, s
     moving_filter_rate_hz: 10.0  # covariance propagation rate while moving (filter_rate_hz applies at rest), Hz

@@ -201,6 +201,12 @@ STRAPDOWN_PARAMS = (
     ),
     ParamSpec("odom_frame_id", "odom", "frame of odometry/ins", read_only=True),
     ParamSpec("base_frame_id", "base_link", "child frame of odometry/ins", read_only=True),
+    ParamSpec(
+        "publish_tf",
+        True,
+        "broadcast odom_frame_id -> base_frame_id on /tf with each odometry/ins pose (tf2_ros)",
+        read_only=True,
+    ),
     ParamSpec("buffer_s", 10.0, "IMU samples kept while waiting for a result, s", 0.1, 600.0),
     ParamSpec(
         "moving_filter_rate_hz",

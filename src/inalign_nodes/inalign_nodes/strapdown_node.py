@@ -4,7 +4,8 @@ A thin adapter around :class:`inalign_core.pipeline.NavigationSession`. IMU samp
 magnetometer sample attached as the alignment node does) are kept for ``buffer_s`` seconds.
 When an `alignment/result` arrives, a session starts from it and catches up on the buffered
 samples stamped after the result, then takes each new sample; every output becomes an
-`odometry/ins` message (pose of base_link in odom, twist in base_link) and an `imu/data`
+`odometry/ins` message (pose of base_link in odom, twist in base_link), with the same pose
+on /tf as odom -> base_link where tf2_ros is importable (``publish_tf``), and an `imu/data`
 message. A newer result starts navigation again from it; `strapdown/reset`, or a stamp
 jumping back by more than a second (a looping bag), goes back to waiting for one.
 """
@@ -55,6 +56,7 @@ from inalign_nodes.node_support import (
     run_nodes,
     steady_timer,
 )
+from inalign_nodes.tf_broadcast import odom_broadcaster
 
 WAITING = "waiting_for_alignment"
 NAVIGATING = "navigating"
@@ -109,6 +111,7 @@ class StrapdownNode(Node):
             Imu, "imu/data", OUTPUT_QOS, event_callbacks=self.events.publisher()
         )
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.tf = odom_broadcaster(self, values["publish_tf"], self.odom_frame, self.base_frame)
         self.sensors = SensorSubscriptions(self, self._on_imu, self.mag, self.events)
         self.create_subscription(
             Imu,
@@ -243,6 +246,10 @@ class StrapdownNode(Node):
             for stamp, values in zip(stamps, rows, strict=True):
                 self.pub_odom.publish(odom(stamp, values))
             self.published += len(out)
+            if self.tf is not None:
+                self.tf.send(stamps, rows)
+        elif self.tf is not None:
+            self.tf.send(stamps, odometry_rows(out, self.q_base_imu).tolist())
         if self.pub_imu.get_subscription_count():
             if self._imu_bytes[0] != self.frame_id:
                 self._imu_bytes = (self.frame_id, MessageBytes(self.frame_id, IMU_DOUBLES))
@@ -286,6 +293,7 @@ class StrapdownNode(Node):
             "results_received": self.results,
             "resets": self.resets,
             "odometry_messages": self.published,
+            "transforms_broadcast": "off" if self.tf is None else self.tf.sent,
             "rate_hz": fmt(self.rate.rate_hz or math.nan),
         }
         session = self.session
