@@ -415,8 +415,12 @@ def test_each_odometry_pose_goes_to_tf2_ros_with_its_stamp_even_with_nobody_on_o
         rest = _rest(8.0)
         h.feed(rest.take(rest.t < T0 + 5.0))
         assert h.spin_until(lambda: bool(h.odometry)), "no navigation"
-        assert h.spin_until(lambda: len(h.odometry) == len(sent))
-        for message, transform in zip(h.odometry, sent, strict=True):
+        h.spin_for(0.2)
+        # One transform per odometry message built (a burst may drop some on the way here).
+        assert len(sent) == strapdown.published
+        by_stamp = {(t.header.stamp.sec, t.header.stamp.nanosec): t for t in sent}
+        for message in h.odometry:
+            transform = by_stamp[message.header.stamp.sec, message.header.stamp.nanosec]
             assert transform.header == message.header
             assert transform.child_frame_id == message.child_frame_id == "base_link"
             p, t = message.pose.pose.position, transform.transform.translation

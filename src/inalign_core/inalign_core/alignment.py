@@ -361,8 +361,9 @@ QUIET_ACCEL_M_S2 = 0.15
 # 1/sqrt(N): with fewer than HINT_MIN_SAMPLES samples it crosses this too often to say much.
 WHITE_VARIANCE_RATIO = 2.0
 HINT_MIN_SAMPLES = 20
-# The detector's threshold is a few tens of percent above the statistic's mean at rest: with
-# twice the variance the model gives, one sensor alone keeps most windows at rest above it.
+# The detector's threshold sits a few tens of percent above the statistic's mean at rest. One
+# sensor with twice the variance its model gives adds to that mean as much as a second sensor
+# does: past the threshold, or to its edge when the other sensor is far quieter than its model.
 NOISY_VARIANCE_RATIO = 2.0
 
 
@@ -374,8 +375,9 @@ def noise_model_hint(
     The samples look static by a plain test that needs no noise model: on every axis the
     variance is at most :data:`WHITE_VARIANCE_RATIO` times the one-sample Allan variance
     (half the mean squared difference of successive samples: white noise and nothing
-    slower), the rate stays within :data:`QUIET_GYRO_RAD_S` of zero (RMS; a steady turn has
-    no variance) and the specific force within :data:`QUIET_ACCEL_M_S2` of its mean (RMS).
+    slower), the rate stays within :data:`QUIET_GYRO_RAD_S` of zero (RMS, the gyro bias in
+    it; a steady turn has no variance) and the specific force within :data:`QUIET_ACCEL_M_S2`
+    of its mean (RMS).
     The one-sample Allan variance is also what the noise model predicts for one sample
     (ARW² · rate, VRW² · rate, the detector's σ²) and what smooth motion hardly changes: if
     it is above :data:`NOISY_VARIANCE_RATIO` times that for the gyro or the accelerometer
