@@ -8,7 +8,9 @@ backwards, a gap, or no magnetometer at all.
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
+import types
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -251,6 +253,23 @@ def test_a_gap_in_the_data_fails_alignment_with_its_reason_and_publishes_nothing
     assert harness.results == [], "a failed alignment published a result"
 
 
+def test_a_rest_lost_to_a_noise_model_that_does_not_fit_says_so_in_the_diagnostics(
+    harness: Harness,
+) -> None:
+    # The node's GX2 model against a unit with a ten times quieter gyro and twice the
+    # accelerometer noise: the detector loses the rest with nothing moving.
+    clean = _rest()
+    w0, f0 = clean.w.mean(axis=0), clean.f.mean(axis=0)
+    unit = Samples(clean.t, w0 + 0.1 * (clean.w - w0), f0 + 2.0 * (clean.f - f0), clean.m)
+    harness.feed(unit)
+    status, values = harness.status(harness.alignment)
+    expected = _reference(_consumed(unit))
+    assert values["state"] == "failed" and expected.status == "failed"
+    assert "`inalign allan` on a recording of it at rest" in expected.reason
+    assert status.message == f"failed: {expected.reason}"
+    assert values["reason"] == expected.reason
+
+
 def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
     harness: Harness,
 ) -> None:
@@ -372,3 +391,51 @@ def test_imu_data_is_built_only_while_somebody_subscribes(
     assert h.spin_until(lambda: len(received) == later.t.shape[0])
     assert sum(built) == later.t.shape[0]
     assert received[0].header.frame_id == "imu_link"
+
+
+def test_each_odometry_pose_goes_to_tf2_ros_with_its_stamp_even_with_nobody_on_odometry(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    sent: list[Any] = []
+
+    class Broadcaster:  # tf2_ros.TransformBroadcaster's interface
+        def __init__(self, node: Node) -> None:
+            self.node = node
+
+        def sendTransform(self, transforms: list[Any]) -> None:
+            sent.extend(transforms)
+
+    fake = types.ModuleType("tf2_ros")
+    fake.TransformBroadcaster = Broadcaster  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "tf2_ros", fake)
+    h = Harness(strapdown=True)
+    try:
+        strapdown = h.strapdown
+        assert strapdown is not None and strapdown.tf is not None
+        rest = _rest(8.0)
+        h.feed(rest.take(rest.t < T0 + 5.0))
+        assert h.spin_until(lambda: bool(h.odometry)), "no navigation"
+        h.spin_for(0.2)
+        # One transform per odometry message built (a burst may drop some on the way here).
+        assert len(sent) == strapdown.published
+        by_stamp = {(t.header.stamp.sec, t.header.stamp.nanosec): t for t in sent}
+        for message in h.odometry:
+            transform = by_stamp[message.header.stamp.sec, message.header.stamp.nanosec]
+            assert transform.header == message.header
+            assert transform.child_frame_id == message.child_frame_id == "base_link"
+            p, t = message.pose.pose.position, transform.transform.translation
+            q, r = message.pose.pose.orientation, transform.transform.rotation
+            assert (t.x, t.y, t.z, r.x, r.y, r.z, r.w) == (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
+        # tf consumers do not subscribe to odometry/ins: the transforms go on without it.
+        (odometry,) = [s for s in h.feeder.subscriptions if s.topic_name == "/odometry/ins"]
+        h.feeder.destroy_subscription(odometry)
+        assert h.spin_until(lambda: strapdown.pub_odom.get_subscription_count() == 0)
+        before, published = len(sent), strapdown.published
+        later = rest.take(rest.t >= T0 + 5.0)
+        h.feed(later)
+        assert len(sent) - before == later.t.shape[0]
+        assert strapdown.published == published
+        _, values = h.status(strapdown)
+        assert values["transforms_broadcast"] == str(len(sent))
+    finally:
+        h.close()
