@@ -285,6 +285,7 @@ def update(
     use_m: bool,
     threshold: float,
     bias_gain: FloatArray,
+    position_gain: float = 1.0,
 ) -> tuple[int, float]:
     """Gated Joseph-form update of ``P`` (n, n) and ``x`` (n,) in place.
 
@@ -294,7 +295,8 @@ def update(
     ``bias_gain`` (3, 3) multiplies the gain of the accelerometer-bias states: the identity
     for the Kalman update, a projector to make some of their directions consider states
     (the Schmidt-Kalman filter: not estimated, their covariance and correlations kept; the
-    Joseph form is the covariance of any gain). Returns the outcome (ACCEPTED, REJECTED by
+    Joseph form is the covariance of any gain); ``position_gain`` 0 makes the position a
+    consider state in the same way. Returns the outcome (ACCEPTED, REJECTED by
     the gate ``threshold`` on the NIS, or NOT_FINITE / NOT_POSITIVE_DEFINITE, which leave
     the filter unchanged too) and the NIS.
     """
@@ -324,6 +326,10 @@ def update(
                     + bias_gain[i, 1] * Kb[1, a]
                     + (bias_gain[i, 2] * Kb[2, a])
                 )
+    if position_gain != 1.0:
+        for i in range(3):
+            for a in range(m):
+                K[i, a] *= position_gain
     for i in range(n):
         for a in range(m):
             x[i] += K[i, a] * y[a]

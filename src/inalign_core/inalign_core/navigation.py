@@ -210,6 +210,9 @@ class NavConfig:
         consider state, the Schmidt-Kalman way: its covariance and correlations are kept,
         its estimate not moved): for a static window, where that bias cannot be told from a
         tilt, so that the level stays the accelerometer's and the bias keeps its prior
+    keep_position : the updates but a position hold leave the position's estimate and
+        variance as they are (a consider state, its correlations kept): rest constrains
+        the change of position, not where the unit is
     rest_check : before aiding a rest, test that its specific force is gravity's reaction
         (gated like an update): a slow horizontal acceleration hardly changes ``|f|``, which
         is all a static detector can see before the attitude is known
@@ -239,6 +242,7 @@ class NavConfig:
     mag_bias_sigma_rad: float = math.radians(2.0)
     mag_bias_tau_s: float = 600.0
     level_from_accel: bool = False
+    keep_position: bool = False
     rest_check: bool = False
     rest_accel_sigma_m_s2: float = 0.02
     rest_recovery_s: float = 1.0
@@ -447,6 +451,7 @@ class Navigator:
         p["position_hold"] = cfg.position_hold_when_static
         p["use_mag"] = cfg.mag_heading
         p["level_from_accel"] = cfg.level_from_accel
+        p["keep_position"] = cfg.keep_position
         p["rest_check"] = cfg.rest_check
         p["rest_accel_var"] = cfg.rest_accel_sigma_m_s2**2
         p["recovery_s"] = cfg.rest_recovery_s

@@ -146,6 +146,7 @@ NAV_PARAMS = np.dtype(
         ("use_mag", np.bool_),
         ("hold_height", np.bool_),
         ("level_from_accel", np.bool_),  # the bias across gravity a consider state
+        ("keep_position", np.bool_),  # updates leave the position a consider state
         ("rest_check", np.bool_),  # test a rest's specific force before aiding it
         ("rest_accel_var", f8),  # added to the mean reading's noise in that test, (m/s²)²
         ("recovery_s", f8),  # a rest refused this long gets its covariance reset
@@ -172,6 +173,7 @@ _E2 = earth.E2
 _gravity_at = kernel(earth.gravity_at)
 _OMEGA_E = earth.OMEGA_E
 _POSE = (0, 1, 2, 6, 7, 8)
+MAX_GAP_GROWTH_S = 600.0
 
 
 @kernel
@@ -227,7 +229,6 @@ def navigate(
         raise ValueError("navigate: the arrays do not have the Navigator's shapes")
     s = state[0]
     p = params[0]
-    sd = s["sd"]
     count = 0
     for k in range(samples.shape[0]):
         row = samples[k]
@@ -250,12 +251,8 @@ def navigate(
                 s["non_monotonic"] += 1
                 continue
             if dt > p["max_gap_s"]:
-                # Not integrated: the state is held and the covariance grows over the gap.
-                s["gaps"] += 1
-                if not _epoch(s, p, P, qc_const, F, Qc, s["interval_s"] + dt, False, False, t):
+                if not _gap(s, p, P, qc_const, F, Qc, s["interval_s"] + dt, t):
                     break
-                forget_history(sd)
-                s["stamp"] = t
             else:
                 static = row["static"]
                 # A filter interval never mixes rest and motion: at a change, the interval
@@ -263,7 +260,7 @@ def navigate(
                 change = static != s["last_static"] and s["interval_s"] > 0.0
                 T = s["interval_s"]
                 if change and not _epoch(
-                    s, p, P, qc_const, F, Qc, T, s["last_static"], True, s["prev_t"]
+                    s, p, P, qc_const, F, Qc, T, s["last_static"], True, s["prev_t"], False
                 ):
                     break
                 s["last_static"] = static
@@ -275,11 +272,17 @@ def navigate(
                     s["has_mag"] = True
                 period = p["rest_period_s"] if static else p["moving_period_s"]
                 if s["interval_s"] + 0.5 * dt >= period and not _epoch(
-                    s, p, P, qc_const, F, Qc, s["interval_s"], static, True, t
+                    s, p, P, qc_const, F, Qc, s["interval_s"], static, True, t, False
                 ):
                     break
         else:
+            # The first sample: a gap if it comes long after the initial state (a node
+            # started after the alignment's result).
             s["have_prev"] = True
+            if t - s["stamp"] > p["max_gap_s"] and not _gap(
+                s, p, P, qc_const, F, Qc, t - s["stamp"], t
+            ):
+                break
             s["stamp"] = t
         s["prev_t"] = t
         for i in range(3):
@@ -289,6 +292,40 @@ def navigate(
         count += 1
     s["samples"] += count
     return count
+
+
+@kernel
+def _gap(
+    s: np.void,
+    p: np.void,
+    P: FloatArray,
+    qc_const: FloatArray,
+    F: FloatArray,
+    Qc: FloatArray,
+    T: float,
+    t: float,
+) -> bool:
+    """A gap of ``T`` seconds up to the sample at ``t``: not integrated, the state held and
+    the covariance grown over it; then the position's error is made independent of the
+    others. Whatever happened in the gap moved the unit by an amount no later rest can
+    tell: rest constrains the change of position, not the position itself (with the
+    correlations of the prediction over the gap, the first zero-velocity updates would
+    have taken the position's sigma from metres to millimetres). The errors grow over
+    :data:`MAX_GAP_GROWTH_S` at most: past the vertical channel's time constant (9.5 min)
+    the linear error model means nothing, and a position sigma of kilometres says all.
+    """
+    s["gaps"] += 1
+    if not _epoch(s, p, P, qc_const, F, Qc, min(T, MAX_GAP_GROWTH_S), False, False, t, True):
+        return False
+    n = P.shape[0]
+    for i in range(3):
+        for j in range(3, n):
+            P[i, j] = 0.0
+            P[j, i] = 0.0
+    s["series_ready"] = False
+    forget_history(s["sd"])
+    s["stamp"] = t
+    return True
 
 
 @kernel
@@ -328,11 +365,14 @@ def _epoch(
     static: bool,
     with_mag: bool,
     stamp: float,
+    held: bool,
 ) -> bool:
     """One filter epoch over the ``T`` seconds since the last: the system matrix of the
     interval, the prediction, then (at rest) zero angular rate, zero velocity and position
     hold, and the magnetometer heading, each accepted update fed back before the next is
-    formed. Returns False when an update failed (``s['failure']`` says how)."""
+    formed. ``held``: the interval is a gap, over which the state was held, and its errors
+    grow as those of a unit at rest. Returns False when an update failed (``s['failure']``
+    says how)."""
     n = P.shape[0]
     sd = s["sd"]
     lla = sd["lla"]
@@ -343,34 +383,29 @@ def _epoch(
     C_mean = 0.5 * (C_now + s["C_epoch"])
     f_n = np.empty(3)
     w_raw = np.zeros(3)
-    f_raw = np.empty(3)
+    f_raw = np.zeros(3)
     if T_acc > 0.0:
         for i in range(3):
             w_raw[i] = s["sum_dtheta"][i] / T_acc
             f_raw[i] = s["sum_dv"][i] / T_acc
-    else:
-        # A gap right after an epoch: no samples in the interval.
-        sf = sd["sf_enu"]
-        for i in range(3):
-            f_raw[i] = C_now[0, i] * sf[0] + C_now[1, i] * sf[1] + C_now[2, i] * sf[2]
-    if static:
+    if static or held:
         # At rest the true specific force is the reaction to gravity and the true rate
         # Earth rate. The measured ones carry sensor noise (and the attitude error); used
         # as known coefficients (f x phi, diag(w) ds) they would make heading and scale
-        # factors look observable from noise, which they are not.
+        # factors look observable from noise, which they are not. (Over a gap nothing is
+        # measured: with no specific force the tilt would not feed the velocity error while
+        # the bias does, and the first rest after it would tell one from the other.)
         f_n[0] = 0.0
         f_n[1] = 0.0
         f_n[2] = _gravity_at(lat, h)
-    elif T_acc > 0.0:
+    else:
+        # Moving: an interval of samples (only a gap has none).
         for i in range(3):
             f_n[i] = s["sum_sf_dt"][i] / T_acc
-    else:
-        for i in range(3):
-            f_n[i] = sd["sf_enu"][i]
     w_b = np.zeros(3)
     f_b = np.zeros(3)
     if n == 22:
-        if static:
+        if static or held:
             wi1, wi2 = _OMEGA_E * math.cos(lat), _OMEGA_E * math.sin(lat)
             for j in range(3):
                 w_b[j] = C_mean[1, j] * wi1 + C_mean[2, j] * wi2
@@ -578,7 +613,8 @@ def _apply(
 ) -> bool:
     """One gated update, counted, its estimate fed back; False (and ``s['failure']``) if
     it could not be made."""
-    outcome, _ = update(P, x, H, R, y, M, use_m, gate, _bias_gain(s, p))
+    position_gain = 0.0 if p["keep_position"] and which != POSITION_HOLD else 1.0
+    outcome, _ = update(P, x, H, R, y, M, use_m, gate, _bias_gain(s, p), position_gain)
     if outcome == ACCEPTED:
         s["accepted"][which] += 1
         sd = s["sd"]

@@ -73,6 +73,7 @@ class NavSessionConfig:
             zaru_when_static=aided,
             position_hold_when_static=False,
             rest_check=True,
+            keep_position=True,
             rest_recovery_s=self.rest_recovery_s,
             mag_bias_sigma_rad=self.mag_heading_bias_sigma_rad,
             mag_bias_tau_s=self.mag_heading_bias_tau_s,

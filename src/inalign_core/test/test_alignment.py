@@ -115,6 +115,28 @@ def test_level_error_equals_the_horizontal_bias_floor_and_sigma_is_honest() -> N
     assert math.sqrt(float(np.mean(np.square(ratios)))) <= 1.5
 
 
+@pytest.mark.parametrize("mode", ["coarse", "paper", "full"])
+@pytest.mark.parametrize("use_mag", [True, False])
+def test_the_level_is_the_accelerometers_in_every_mode(mode: str, use_mag: bool) -> None:
+    # The baseline no static filter may lose to: the up-vector of the window's mean
+    # specific force. GX2 errors, drifting accelerometer bias included.
+    floor = float(NoiseModel.gx2().accel_bias_sigma_m_s2[0]) / 9.80665
+    for seed in range(3):
+        case = run_case(seed, mode, rest_s=30.0, config={"use_mag": use_mag})
+        result = case.result
+        assert result.q_enu_flu is not None and result.attitude_cov_rad2 is not None
+        assert result.window_start_s is not None and result.window_end_s is not None
+        sim = case.sim
+        window = (sim.stamps >= result.window_start_s) & (sim.stamps <= result.window_end_s)
+        mean = sim.accel_m_s2[window].mean(axis=0)
+        up = quat_to_dcm(result.q_enu_flu)[2]  # ENU up in body axes
+        departure = math.degrees(math.acos(min(1.0, float(up @ mean) / np.linalg.norm(mean))))
+        assert departure <= 0.03, (seed, departure)
+        # Never better than a horizontal accelerometer bias allows.
+        sigma = np.sqrt(np.diag(result.attitude_cov_rad2)[:2])
+        assert np.all(sigma >= 0.9 * floor), (seed, np.degrees(sigma))
+
+
 def test_full_mode_heading_and_biases_within_their_sigmas() -> None:
     gyro_errors = []
     for seed in range(8):

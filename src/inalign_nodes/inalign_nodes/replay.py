@@ -412,6 +412,9 @@ def _run(args: argparse.Namespace, progress: Progress) -> int:
                     "skipped_non_finite": stats.non_finite,
                     "skipped_non_monotonic": stats.non_monotonic,
                     "gaps": stats.gaps,
+                    "static_samples": replay.session.static_samples,
+                    "rest_refused_epochs": stats.rest_refused,
+                    "rest_recoveries": stats.recoveries,
                     "odometry_messages": replay.odometry_messages,
                 }
             document["parameters"] = replay.alignment_parameters

@@ -310,6 +310,8 @@ class StrapdownNode(Node):
                 skipped_non_monotonic=stats.non_monotonic,
                 gaps=stats.gaps,
                 static_samples=session.static_samples,
+                rest_refused_epochs=stats.rest_refused,
+                rest_recoveries=stats.recoveries,
                 gyro_bias_rad_s=fmt3(nav.gyro_bias_rad_s),
                 accel_bias_m_s2=fmt3(nav.accel_bias_m_s2),
             )

@@ -388,3 +388,35 @@ def test_imu_data_takes_each_samples_own_accelerometer_bias_whatever_the_block(
         rows[block] = decoded[1]
     assert rows[1].shape == rows[4096].shape and rows[1].shape[0] > 500
     np.testing.assert_allclose(rows[4096][:, 25:28], rows[1][:, 25:28], rtol=0, atol=1e-12)
+
+
+def test_a_stop_and_go_replay_counts_its_rests_and_stops_at_each(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # What a user of the stop-and-go recipe gets: at the end of every later rest the
+    # published speed is back to nothing, and alignment.json counts what the rests did.
+    scenario = make_scenario("stop-and-go", duration_s=75.0, rest_s=20.0)
+    sim = simulate(scenario, imu="gx2", seed=4)
+    bag = write_bag(tmp_path / "bag", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    params = tmp_path / "params.yaml"
+    params.write_text(
+        "/**:\n  ros__parameters:\n    use_mag: false\n"
+        f"    latitude_deg: {scenario.lat_deg}\n    height_m: {scenario.height_m}\n"
+        "alignment_node:\n  ros__parameters:\n    min_static_s: 10.0\n    max_static_s: 18.0\n"
+    )
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(params))
+    assert code == 0, err
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    navigation = doc["navigation"]
+    assert navigation["static_samples"] > 2000 and navigation["rest_refused_epochs"] > 0
+    assert navigation["rest_recoveries"] >= 0
+    with AnyReader([tmp_path / "out" / "bag"]) as reader:
+        wanted = [c for c in reader.connections if c.topic == "/odometry/ins"]
+        rows = [cdr.decode(cdr.ODOMETRY_TYPE, [raw]) for _, _, raw in reader.messages(wanted)]
+    stamps = np.concatenate([r[0] for r in rows if r is not None])
+    twist = np.concatenate([r[1] for r in rows if r is not None])[:, 43:46]
+    start = float(sim.stamps[0])
+    ends = [start + b for a, b in scenario.rest_windows_s() if a > 20.0 and b - a >= 2.0]
+    assert len(ends) >= 5
+    speeds = [float(np.linalg.norm(twist[np.searchsorted(stamps, e) - 1])) for e in ends]
+    assert max(speeds) <= 0.05, speeds
