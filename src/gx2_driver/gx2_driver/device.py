@@ -135,6 +135,7 @@ class Gx2Stats:
     checksum_errors: int
     bytes_skipped: int
     resyncs: int
+    false_records: int
     reconnects: int
     open_failures: int
     stalls: int
@@ -256,7 +257,8 @@ class Gx2Device:
         self._queue: queue.Queue[Gx2Sample] = queue.Queue(maxsize=max(1, queue_size))
         self._time = DeviceClock(time_offset=time_offset, time_scale=time_scale)
         self._unwrapper = TickUnwrapper()
-        self._parser = p.StreamParser()
+        # As while streaming with no request outstanding (the opening sequence widens it).
+        self._parser = p.StreamParser(headers={self.record})
         self._stop = threading.Event()
         self._streaming = threading.Event()
         self._thread: threading.Thread | None = None
@@ -269,6 +271,10 @@ class Gx2Device:
         self._identity: DeviceIdentity | None = None
         self._period_s = 1.0 / 100.0
         self._period_ticks = p.TICKS_PER_DIVIDER * p.DIVIDER_DEFAULT
+        if rate_hz is not None:
+            self._period_ticks = p.TICKS_PER_DIVIDER * p.divider_for_rate(rate_hz)
+            self._period_s = self._period_ticks / p.TICKS_PER_S
+        self._parser.follow(self.record, self._period_ticks)
         self._last_dev_ticks: int | None = None
         self._last_host_stamp = -math.inf
         self._connections = 0
@@ -318,6 +324,7 @@ class Gx2Device:
             checksum_errors=c.checksum_errors,
             bytes_skipped=c.bytes_skipped,
             resyncs=c.resyncs,
+            false_records=c.false_records,
             reconnects=max(0, self._connections - 1),
             open_failures=self._open_failures,
             stalls=self._stalls,
@@ -548,6 +555,7 @@ class Gx2Device:
                 divider = self._write_divider(ser, wanted)
         self._period_ticks = p.TICKS_PER_DIVIDER * divider
         self._period_s = divider / p.CYCLE_BASE_HZ
+        self._parser.follow(self.record, self._period_ticks)
         need = p.REPLY_LENGTH[self.record] / self._period_s
         if need > p.LINK_BYTES_PER_S:
             self._emit(
@@ -623,16 +631,11 @@ class Gx2Device:
                     parser.set_headers({self.record, *self._waiters})
                 self._headers_version = version
             data = self._read(ser)
-            host_time = self._clock()
-            for frame in parser.feed(data, host_time):
-                if frame.command == self.record:
-                    last_valid = time.monotonic()
-                    if stalled:
-                        stalled = False
-                        self._emit("stall_end", "info", "records arrive again")
-                    self._deliver(frame)
-                else:
-                    self._route_reply(frame)
+            if self.feed(data, self._clock()):
+                last_valid = time.monotonic()
+                if stalled:
+                    stalled = False
+                    self._emit("stall_end", "info", "records arrive again")
             if parser.counters.checksum_errors != checksum_errors:
                 n = parser.counters.checksum_errors - checksum_errors
                 checksum_errors = parser.counters.checksum_errors
@@ -650,6 +653,20 @@ class Gx2Device:
                 self._rate_hz = self._rate_window_count / elapsed
                 self._rate_window_start = now
                 self._rate_window_count = 0
+
+    def feed(self, data: bytes, host_time: float) -> int:
+        """Bytes as read from the port, turned into samples and routed replies: the reader
+        thread's path, open to offline use on a device that was never started (its stream
+        is then ``record`` at ``rate_hz``, 100 Hz without). Returns how many streamed
+        records the bytes completed."""
+        records = 0
+        for frame in self._parser.feed(data, host_time):
+            if frame.command == self.record:
+                records += 1
+                self._deliver(frame)
+            else:
+                self._route_reply(frame)
+        return records
 
     def _route_reply(self, frame: p.Frame) -> None:
         with self._waiters_lock:
@@ -716,14 +733,17 @@ class Gx2Device:
         except Exception as exc:  # the reader thread must survive a broken callback
             self._emit("callback_error", "error", f"on_sample raised {exc!r}")
 
+    def _count_gap(self, missed: int, when: str) -> None:
+        self._gaps += 1
+        self._missed_cycles += missed
+        self._emit("gap", "warn", f"{missed} cycle(s) missing {when}")
+
     def _to_sample(self, rec: p.InertialRecord, host_time: float) -> Gx2Sample | None:
         total_ticks = self._unwrapper.unwrap(rec.ticks)
         if self._last_dev_ticks is not None:
             cycles = round((total_ticks - self._last_dev_ticks) / self._period_ticks)
             if cycles > 1:
-                self._gaps += 1
-                self._missed_cycles += cycles - 1
-                self._emit("gap", "warn", f"{cycles - 1} cycle(s) missing before this record")
+                self._count_gap(cycles - 1, "before this record")
         self._last_dev_ticks = total_ticks
         dt = self._period_s
         # In floats until the sample's arrays: a dozen fewer numpy calls per record (their

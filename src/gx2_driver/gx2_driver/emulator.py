@@ -360,6 +360,7 @@ class Gx2Emulator:
         self._unplugged_until: float | None = None
         self._unplug_done = False
         self._first_power_up = True
+        self._sink: Callable[[bytes], None] | None = None
         self._power_up()
 
     # -------------------------------------------------------------------------- lifecycle
@@ -380,6 +381,27 @@ class Gx2Emulator:
             self._thread.join(5.0)
             self._thread = None
         self._close_terminal()
+
+    def offline(self, cycles: int) -> Iterator[bytes]:
+        """What the device writes in each of ``cycles`` calculation cycles, computed at once,
+        with no terminal and no clock (offline tests of the parser and driver). The device
+        streams only what it streams from power-up (``Faults.already_streaming``); the
+        unplug fault needs a terminal and is refused here."""
+        if self._thread is not None:
+            raise EmulatorError("the emulator is running on its terminal")
+        if self.faults.unplug_at_s is not None:
+            raise EmulatorError("an unplug needs a terminal: not available offline")
+        written: list[bytes] = []
+        self._sink = written.append
+        try:
+            for _ in range(cycles):
+                period = self.divider / p.CYCLE_BASE_HZ
+                self._t_ticks += p.TICKS_PER_DIVIDER * self.divider
+                self._cycle(period)
+                yield b"".join(written)
+                written.clear()
+        finally:
+            self._sink = None
 
     def __enter__(self) -> Gx2Emulator:
         self.start()
@@ -575,6 +597,10 @@ class Gx2Emulator:
         return junk
 
     def _write(self, data: bytes) -> None:
+        if self._sink is not None:
+            self._sink(data)
+            self.stats.bytes_written += len(data)
+            return
         if self._master is None:
             return
         try:

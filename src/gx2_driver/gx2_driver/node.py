@@ -278,6 +278,7 @@ class Gx2Node(Node):
             "records": stats.records,
             "samples": stats.samples,
             "checksum_errors": stats.checksum_errors,
+            "false_records": stats.false_records,
             "resyncs": stats.resyncs,
             "bytes_skipped": stats.bytes_skipped,
             "reconnects": stats.reconnects,

@@ -525,16 +525,44 @@ class ParserCounters:
 
     Attributes
     ----------
-    frames : replies returned (checksum good)
-    checksum_errors : candidate replies (known echo byte, full length) whose checksum failed
+    frames : replies returned (checksum good and, for the followed record, in the stream)
+    checksum_errors : replies due at that point of the stream (right after a good one) whose
+        checksum failed: a corrupted or truncated reply. A header byte met while skipping
+        bytes that starts no good reply is a false start, counted in ``bytes_skipped`` only
     bytes_skipped : bytes discarded while looking for the next good reply
     resyncs : runs of discarded bytes, i.e. times the parser lost and regained the framing
+    false_records : records of the followed stream with a good checksum whose timer did not
+        fit the stream and that no following record confirmed: bytes that summed right by
+        chance (1 in 65536 of the false starts), dropped
     """
 
     frames: int = 0
     checksum_errors: int = 0
     bytes_skipped: int = 0
     resyncs: int = 0
+    false_records: int = 0
+
+
+# How far a record's timer may be from one period after the record before it, in periods.
+STREAM_TOLERANCE = 0.25
+# Bytes a record waiting for confirmation may wait for the next record of the stream.
+CONFIRM_WITHIN = 1024
+
+
+@dataclass
+class _Held:
+    """A record of the followed stream waiting for the next one to confirm it: where it is in
+    the buffer, its timer and frame, what was found after it (held back with it), and the
+    parser's state before it, to go back to should it prove false."""
+
+    start: int
+    end: int
+    ticks: int
+    frame: Frame
+    after: list[Frame]
+    counters: ParserCounters
+    skipping: bool
+    in_step: bool
 
 
 @dataclass
@@ -546,6 +574,20 @@ class StreamParser:
     moves past it; bad, the parser moves on **one byte** and tries again from there. Bytes
     that start no good reply are skipped and counted. The serial port is never reopened for
     this; nothing but :meth:`feed` consumes bytes.
+
+    A 16-bit sum lets one false start in 65536 through, and garbage full of header bytes
+    makes many. So the streamed record, once :meth:`follow` names it, must also fit the
+    stream: its timer advances by about one period (within :data:`STREAM_TOLERANCE`) from
+    the last record accepted. One that does not (the first after a reset, the first after a
+    gap, or bytes that summed right by chance) is held back, with whatever follows it, until
+    a record of the stream confirms it: that one's timer advances from the held record's by
+    about one period, or by whole cycles of the device's timer within a second (records
+    missing in between, or a device streaming at another rate than its divider was read
+    as). A record that neither confirms it nor goes on from the stream before it (by the
+    same rule) is taken for a false one and skipped. One that goes on from the stream
+    before it, or none within :data:`CONFIRM_WITHIN` bytes, shows the held record false:
+    the parser goes back to it and moves on one byte, so a false record can swallow neither
+    the start of a true one nor the replies after it.
 
     Parameters
     ----------
@@ -559,8 +601,14 @@ class StreamParser:
 
     def __post_init__(self) -> None:
         self._buf = bytearray()
+        self._scan = 0  # where the next feed goes on (beyond 0 only while a record is held)
         self._skipping = False
+        self._in_step = True
         self._lengths = [0] * 256
+        self._record = -1
+        self._period = 0
+        self._last_ticks: int | None = None
+        self._held: _Held | None = None
         self.set_headers(self.headers)
 
     def set_headers(self, headers: Iterable[int] | None) -> None:
@@ -571,21 +619,69 @@ class StreamParser:
             raise ProtocolError(f"not GX2 replies: {', '.join(f'0x{h:02X}' for h in unknown)}")
         self._lengths = [REPLY_LENGTH[b] if b in accepted else 0 for b in range(256)]
 
+    def follow(self, record: int, period_ticks: int) -> None:
+        """Check every ``record`` against the stream's timer (see the class); the timer
+        history starts over, as after :meth:`reset`."""
+        if record not in SAMPLE_RECORDS:
+            raise ProtocolError(f"0x{record:02X} is not a streamable record")
+        if not 0 < period_ticks < TIMER_MODULUS // 2:
+            raise ProtocolError(f"period of {period_ticks} ticks is not a GX2 cycle")
+        self._record = record
+        self._period = period_ticks
+        self._last_ticks = None
+
     @property
     def pending(self) -> int:
-        """Bytes held back because they may be the start of a reply still arriving."""
+        """Bytes held back: the start of a reply still arriving, or a record (and what came
+        after it) waiting for confirmation."""
         return len(self._buf)
 
     def reset(self) -> None:
-        """Forget buffered bytes (after the port was flushed or reopened); keep the counters."""
+        """Forget buffered bytes and the stream's timer (after the port was flushed or
+        reopened: the device may have restarted); keep the counters."""
         self._buf.clear()
+        self._scan = 0
         self._skipping = False
+        self._in_step = True
+        self._last_ticks = None
+        self._held = None
 
     def _skip(self) -> None:
         self.counters.bytes_skipped += 1
+        self._in_step = False
         if not self._skipping:
             self._skipping = True
             self.counters.resyncs += 1
+
+    def _fits(self, ticks: int, after: int) -> bool:
+        """Whether timer ``ticks`` is about one period after timer ``after``."""
+        step = (ticks - after) % TIMER_MODULUS
+        return abs(step - self._period) <= self._period * STREAM_TOLERANCE
+
+    def _confirms(self, ticks: int, held: int) -> bool:
+        """Whether a record with timer ``ticks`` confirms the held record (timer ``held``).
+
+        Beyond one period, the step must be exact: the timer counts 384 ticks per unit of
+        the divider, so records are a whole number of units apart, at least one cycle at the
+        fastest rate (170 units) and at most one second (51200). A random step is that in
+        about 12 cases of a million.
+        """
+        if self._fits(ticks, held):
+            return True
+        units, rest = divmod((ticks - held) % TIMER_MODULUS, TICKS_PER_DIVIDER)
+        return rest == 0 and DIVIDER_MIN <= units <= DIVIDER_MAX
+
+    def _drop_held(self, held: _Held) -> int:
+        """The held record was false: back to the state before it, one byte past its start."""
+        self._held = None
+        counters = self.counters
+        for name, value in vars(held.counters).items():
+            setattr(counters, name, value)
+        counters.false_records += 1
+        self._skipping = held.skipping
+        self._in_step = held.in_step
+        self._skip()
+        return held.start + 1
 
     def feed(self, data: bytes | bytearray, host_time: float = 0.0) -> list[Frame]:
         """Add bytes and return the replies they complete, in stream order.
@@ -598,10 +694,16 @@ class StreamParser:
         buf = self._buf
         buf += data
         lengths = self._lengths
+        record = self._record
+        counters = self.counters
         out: list[Frame] = []
         n = len(buf)
-        i = 0
+        i = self._scan
         while i < n:
+            held = self._held
+            if held is not None and i - held.end > CONFIRM_WITHIN:
+                i = self._drop_held(held)
+                continue
             length = lengths[buf[i]]
             if length == 0:
                 self._skip()
@@ -610,14 +712,69 @@ class StreamParser:
             if n - i < length:
                 break
             end = i + length
-            if sum(buf[i : end - 2]) & 0xFFFF == (buf[end - 2] << 8 | buf[end - 1]):
-                out.append(Frame(bytes(buf[i:end]), host_time))
-                self.counters.frames += 1
-                self._skipping = False
-                i = end
-            else:
-                self.counters.checksum_errors += 1
+            if sum(buf[i : end - 2]) & 0xFFFF != (buf[end - 2] << 8 | buf[end - 1]):
+                if self._in_step:
+                    counters.checksum_errors += 1
                 self._skip()
                 i += 1
-        del buf[:i]
+                continue
+            frame = Frame(bytes(buf[i:end]), host_time)
+            if buf[i] == record:
+                ticks = _ticks_at(buf, end)
+                if held is not None:
+                    if not self._confirms(ticks, held.ticks):
+                        last = self._last_ticks
+                        if last is not None and self._confirms(ticks, last):
+                            # This one goes on from the stream before: the held one was false.
+                            i = self._drop_held(held)
+                        else:
+                            # This one, or both: the held one waits for a record that fits.
+                            counters.false_records += 1
+                            self._skip()
+                            i += 1
+                        continue
+                    self._held = None
+                    out.append(held.frame)
+                    out += held.after
+                    counters.frames += 1 + len(held.after)
+                elif self._last_ticks is None or not self._fits(ticks, self._last_ticks):
+                    self._held = _Held(
+                        i,
+                        end,
+                        ticks,
+                        frame,
+                        [],
+                        ParserCounters(**vars(counters)),
+                        self._skipping,
+                        self._in_step,
+                    )
+                    self._skipping = False
+                    self._in_step = True
+                    i = end
+                    continue
+                self._last_ticks = ticks
+            elif held is not None:
+                held.after.append(frame)
+                self._skipping = False
+                self._in_step = True
+                i = end
+                continue
+            out.append(frame)
+            counters.frames += 1
+            self._skipping = False
+            self._in_step = True
+            i = end
+        # Bytes before a held record are done with; the held record and what follows it
+        # stay until it is confirmed or dropped.
+        keep = i if self._held is None else self._held.start
+        del buf[:keep]
+        self._scan = i - keep
+        if self._held is not None:
+            self._held.start -= keep
+            self._held.end -= keep
         return out
+
+
+def _ticks_at(buf: bytearray, end: int) -> int:
+    """The 32-bit timer of the record ending at ``end`` (the 4 bytes before its checksum)."""
+    return buf[end - 6] << 24 | buf[end - 5] << 16 | buf[end - 4] << 8 | buf[end - 3]

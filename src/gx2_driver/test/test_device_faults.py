@@ -16,7 +16,7 @@ import pytest
 
 from gx2_driver import protocol as p
 from gx2_driver.device import Gx2ConfigError, Gx2Device, Gx2Sample
-from gx2_driver.emulator import Faults, make_source
+from gx2_driver.emulator import Faults, Gx2Emulator, make_source, static_source
 from inalign_core.rotation import quat_to_euler
 
 SPEED = 5.0
@@ -31,7 +31,8 @@ def test_a_bad_checksum_costs_that_record_only(run_pair: Any) -> None:
     assert len(missing) >= 15
     assert np.all(np.diff(missing) == 25)
     assert run.stats.missed_cycles == len(missing)
-    assert run.stats.checksum_errors >= len(missing)
+    # Each damaged record counted once (the last may have come after the last sample).
+    assert run.stats.checksum_errors - len(missing) in (0, 1)
     assert run.stats.reconnects == 0
     assert "disconnected" not in run.kinds()
 
@@ -55,6 +56,34 @@ def test_truncated_records_are_skipped_without_reopening(run_pair: Any) -> None:
     assert len(missing) >= 15
     assert np.all(np.diff(missing) == 20)
     assert run.stats.reconnects == 0
+
+
+def test_offline_garbage_and_truncation_deliver_every_intact_record_and_true_counts(
+    tmp_path: Path,
+) -> None:
+    # Every record after 200 bytes of garbage rich in header bytes, every other record cut
+    # short; in this seed's stream one false record (a good checksum by chance) comes up.
+    faults = Faults(
+        already_streaming=0xCB, garbage_every=1, garbage_bytes=200, truncate_every=2, seed=16
+    )
+    emulator = Gx2Emulator(tmp_path / "gx2", faults=faults)
+    samples: list[Gx2Sample] = []
+    device = Gx2Device(str(tmp_path / "gx2"), on_sample=samples.append)
+    for k, data in enumerate(emulator.offline(600)):
+        device.feed(data, host_time=k * 0.01)
+    truth = next(static_source())
+    for s in samples:
+        np.testing.assert_allclose(s.accel_m_s2, truth.accel_m_s2, rtol=1e-6, atol=1e-6)
+    # Cycle k carries timer k x period: the intact records are the odd cycles, every one.
+    cycles = [round(s.device_time_s * 100.0) for s in samples]
+    assert cycles == list(range(1, 600, 2))
+    stats = device.stats
+    assert stats.false_records >= 1
+    assert stats.gaps == stats.missed_cycles == len(cycles) - 1
+    # No damaged record was due right after a good one (garbage comes first each time):
+    # only a burst beginning with the record's header byte could count here.
+    assert stats.checksum_errors <= emulator.stats.garbage_bursts // 100
+    assert emulator.stats.truncated == 300
 
 
 def test_nan_magnetometer_fields_are_flagged_not_delivered(run_pair: Any) -> None:

@@ -260,3 +260,146 @@ def test_frames_carry_the_host_time_of_the_read_that_completed_them() -> None:
         p.Frame(SHEET_C2, 2.0),
         p.Frame(SHEET_C4, 2.0),
     ]
+
+
+# ------------------------------------------------------------- records that fit the stream
+
+PERIOD = p.TICKS_PER_DIVIDER * p.DIVIDER_DEFAULT  # 100 Hz
+
+
+def _cb(ticks: int, accel: tuple[float, float, float] = (0.01, -0.02, -1.0)) -> bytes:
+    """A 0xCB record: a level unit's readings at device timer ``ticks``."""
+    record = p.InertialRecord(
+        0xCB,
+        ticks % p.TIMER_MODULUS,
+        np.array(accel),
+        np.array([1e-3, -2e-3, 5e-4]),
+        mag_gauss=np.array([0.2, 0.0, 0.4]),
+    )
+    return p.encode_reply(record)
+
+
+def _following(period: int = PERIOD) -> p.StreamParser:
+    parser = p.StreamParser(headers={0xCB})
+    parser.follow(0xCB, period)
+    return parser
+
+
+def _ticks(frames: list[p.Frame]) -> list[int]:
+    return [int(p.decode(f.data).ticks) // PERIOD for f in frames]  # type: ignore[union-attr]
+
+
+def _overlapping_false_record(true_record: bytes) -> bytes:
+    """Bytes that, followed by ``true_record``, start a 0xCB with a good checksum ending inside
+    it: a false record that would swallow the head of the true one."""
+    length = p.REPLY_LENGTH[0xCB]
+    for k in range(10, length - 2):  # k bytes of ours, then the first length - k of the record
+        target = true_record[length - k - 2] << 8 | true_record[length - k - 1]
+        need = (target - 0xCB - sum(true_record[: length - k - 2])) % 65536
+        if need <= 255 * (k - 1):
+            fill = [need // (k - 1)] * (k - 1)
+            fill[0] += need - sum(fill)
+            false = bytes([0xCB, *fill])
+            assert p.checksum_ok((false + true_record)[:length])
+            return false
+    raise AssertionError("no overlap gives a good checksum for this record")
+
+
+def test_a_record_with_a_good_checksum_and_a_timer_from_nowhere_is_dropped() -> None:
+    forged = _cb(123_456_789, accel=(0.0, 0.0, -1.0))  # plausible values, checksum good
+    stream = b"".join(_cb(k * PERIOD) for k in range(1, 6)) + forged
+    stream += b"".join(_cb(k * PERIOD) for k in range(6, 11))
+    parser = _following()
+    frames = parser.feed(stream)
+    assert _ticks(frames) == list(range(1, 11))
+    c = parser.counters
+    assert (c.false_records, c.checksum_errors) == (1, 0)
+    assert (c.bytes_skipped, c.resyncs) == (len(forged), 1)
+
+
+def test_a_false_record_cannot_swallow_the_true_record_it_overlaps() -> None:
+    records = [_cb(k * PERIOD) for k in range(1, 11)]
+    false = _overlapping_false_record(records[5])
+    stream = b"".join(records[:5]) + false + b"".join(records[5:])
+    parser = _following()
+    frames = [f for i in range(0, len(stream), 7) for f in parser.feed(stream[i : i + 7])]
+    assert _ticks(frames) == list(range(1, 11))
+    assert parser.counters.false_records == 1
+    assert parser.counters.bytes_skipped == len(false)
+
+
+def test_after_a_gap_the_next_record_confirms_the_first_one_and_nothing_is_lost() -> None:
+    cycles = [1, 2, 3, 9, 10, 11, 40, 41]
+    garbage = bytes(range(0, 0xC0, 3))  # no header byte in it
+    stream = b"".join(_cb(k * PERIOD) + (garbage if k == 9 else b"") for k in cycles)
+    parser = _following()
+    frames = [f for i in range(0, len(stream), 43) for f in parser.feed(stream[i : i + 43])]
+    assert _ticks(frames) == cycles
+    c = parser.counters
+    assert (c.false_records, c.checksum_errors) == (0, 0)
+    assert (c.bytes_skipped, c.resyncs) == (len(garbage), 1)
+    assert parser.pending == 0
+
+
+def test_a_device_at_another_rate_than_its_divider_still_delivers_every_record() -> None:
+    for actual in (PERIOD // 2, 2 * PERIOD, 3 * PERIOD):
+        stream = b"".join(_cb(k * actual) for k in range(1, 30))
+        parser = _following(PERIOD)
+        frames = parser.feed(stream) + parser.feed(_cb(30 * actual))
+        got = [int(p.decode(f.data).ticks) // actual for f in frames]  # type: ignore[union-attr]
+        assert got[:29] == list(range(1, 30)), actual  # the 30th may wait for a 31st
+        assert parser.counters.false_records == 0
+
+
+def test_checksum_errors_count_damaged_records_not_header_bytes_inside_garbage() -> None:
+    rng = np.random.default_rng(3)
+    stream = b""
+    damaged = in_step = 0
+    for k in range(1, 200):
+        record = bytearray(_cb(k * PERIOD))
+        if k % 10 == 0:
+            record[20] ^= 0x5A
+            damaged += 1
+            # One right after garbage is part of what is skipped: no record was due there.
+            in_step += (k - 1) % 7 != 0
+        stream += bytes(record)
+        if k % 7 == 0:  # garbage where every other byte is the record's header
+            burst = rng.integers(0, 0xC0, 40, dtype=np.uint8)
+            burst[1::2] = 0xCB
+            stream += burst.tobytes()
+    parser = _following()
+    frames = parser.feed(stream) + parser.feed(_cb(200 * PERIOD))
+    assert len(frames) == 200 - damaged
+    assert parser.counters.false_records == 0
+    assert in_step == 16
+    assert parser.counters.checksum_errors == in_step
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(st.one_of(st.just(None), junk()), min_size=1, max_size=25),
+    st.lists(st.integers(0, 3000), max_size=12),
+)
+def test_a_followed_stream_recovers_every_intact_record_and_counts_every_skipped_byte(
+    plan: list[bytes | None], cuts: list[int]
+) -> None:
+    # None: the next cycle's record; junk: that cycle's record is lost and junk takes its
+    # place. Two records close the stream, so that the last intact one is confirmed.
+    segments: list[tuple[str, bytes]] = []
+    for k, item in enumerate([*plan, None, None], start=1):
+        segments.append(("record", _cb(k * PERIOD)) if item is None else ("junk", item))
+    segments.append(("junk", bytes(max(p.REPLY_LENGTH.values()))))
+    assume(not _junk_contains_a_valid_reply(segments))
+    data = b"".join(b for _, b in segments)
+    parser = _following()
+    frames = _feed_in_chunks(parser, data, sorted(c for c in cuts if c <= len(data)))
+    assert [f.data for f in frames] == [b for kind, b in segments if kind == "record"]
+    runs = sum(
+        1
+        for i, (kind, _) in enumerate(segments)
+        if kind == "junk" and (i == 0 or segments[i - 1][0] != "junk")
+    )
+    assert parser.counters.resyncs == runs
+    assert parser.counters.bytes_skipped == sum(len(b) for kind, b in segments if kind == "junk")
+    assert parser.counters.false_records == 0
+    assert parser.pending == 0
