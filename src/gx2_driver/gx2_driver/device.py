@@ -127,7 +127,9 @@ class Gx2Event:
 
 @dataclass(frozen=True)
 class Gx2Stats:
-    """Counters since :meth:`Gx2Device.start`, and the current connection's state."""
+    """Counters over the device object's life (every connection), and the current
+    connection's state. ``gaps`` and ``missed_cycles`` include the records a reconnection
+    cost (the cycles between the last record before it and the first after it)."""
 
     connected: bool
     records: int
@@ -276,6 +278,7 @@ class Gx2Device:
             self._period_s = self._period_ticks / p.TICKS_PER_S
         self._parser.follow(self.record, self._period_ticks)
         self._last_dev_ticks: int | None = None
+        self._last_sample_host: float | None = None
         self._last_host_stamp = -math.inf
         self._connections = 0
         self._samples = 0
@@ -744,7 +747,15 @@ class Gx2Device:
             cycles = round((total_ticks - self._last_dev_ticks) / self._period_ticks)
             if cycles > 1:
                 self._count_gap(cycles - 1, "before this record")
+        elif self._last_sample_host is not None:
+            # The first record of a new connection: the device's timer may have restarted, so
+            # the host clock tells how many cycles the reconnection cost.
+            elapsed_s = (host_time - self._last_sample_host) * self.time_scale
+            missed = round(elapsed_s / self._period_s) - 1
+            if missed > 0:
+                self._count_gap(missed, "while the device was reconnected")
         self._last_dev_ticks = total_ticks
+        self._last_sample_host = host_time
         dt = self._period_s
         # In floats until the sample's arrays: a dozen fewer numpy calls per record (their
         # fixed cost is most of the reader's time at 100 Hz); the same products.

@@ -46,7 +46,9 @@ def test_a_stall_is_counted_and_streaming_resumes_without_reopening(run_pair: An
     assert np.all(np.diff([s.stamp for s in run.samples]) > 0.0)
 
 
-def test_data_comes_back_within_2_s_after_the_device_reappears(run_pair: Any) -> None:
+def test_data_comes_back_within_2_s_after_the_device_reappears_and_its_loss_is_counted(
+    run_pair: Any,
+) -> None:
     faults = Faults(unplug_at_s=1.0, unplug_s=1.5)
     run = run_pair(
         timeout_s=10.0,
@@ -59,6 +61,12 @@ def test_data_comes_back_within_2_s_after_the_device_reappears(run_pair: Any) ->
     first_after = _first_after_gap(run.samples)
     assert first_after is not None
     assert run.arrivals[first_after] - run.emulator.plugged_at < 2.0
+    # The records of the time between (about 2 s at 100 Hz) count as one gap, by the clock
+    # of this test, within what the reader's scheduling can add at either end.
+    silent_s = run.arrivals[first_after] - run.arrivals[first_after - 1]
+    lost = round(silent_s / 0.01) - 1
+    assert run.stats.gaps == 1
+    assert abs(run.stats.missed_cycles - lost) <= 5 + 0.05 * lost, (run.stats, lost)
     # The device powered up again (timer from zero) and the driver re-ran the opening sequence.
     assert run.emulator.power_ups == 2
     assert run.samples[first_after].device_time_s < 2.0
