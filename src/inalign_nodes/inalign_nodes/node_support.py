@@ -10,11 +10,13 @@ subscriptions by deciding on stamps (see :class:`MagPairing`).
 from __future__ import annotations
 
 import gc
+import inspect
 import math
 import os
 import signal
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
@@ -241,7 +243,9 @@ class MagPairing:
 
 
 class QosEvents:
-    """Event callbacks: one warning when a peer's QoS cannot connect; lost samples counted."""
+    """Event callbacks: one warning when a peer's QoS cannot connect; lost samples counted
+    (``lost``: the middleware's message-lost events, and what :class:`MissedMessages` finds
+    on the sensor streams)."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
@@ -264,13 +268,78 @@ class QosEvents:
             )
         )
 
-    def subscription(self) -> SubscriptionEventCallbacks:
+    def subscription(self, count_lost: bool = True) -> SubscriptionEventCallbacks:
+        """The callbacks of a subscription; ``count_lost=False`` where the subscription counts
+        its losses from sequence numbers (:class:`MissedMessages`), not to count them twice."""
         return SubscriptionEventCallbacks(
             incompatible_qos=lambda info: self._incompatible(
                 "a publisher offers a QoS this subscription cannot accept", info
             ),
-            message_lost=self._lost,
+            message_lost=self._lost if count_lost else None,
         )
+
+
+class MissedMessages:
+    """Messages of a topic published while this subscription existed that it never got,
+    found from the publishers' sequence numbers, added to ``events.lost``.
+
+    DDS numbers each publisher's messages from 1. A number more than one past the previous
+    one means messages lost on the way. A number at or below the previous one is a new
+    publisher (a restarted driver): the messages it published before this subscription
+    matched it never arrive, and no middleware event reports them. Those published after
+    this subscription was created count as lost: how many, the first message's source time
+    tells, at the publisher's rate as its next message shows (all of them for a publisher
+    that appeared later than the subscription).
+    """
+
+    def __init__(self, events: QosEvents) -> None:
+        self._events = events
+        self._since_ns = time.time_ns()
+        self._last: int | None = None
+        self._first: tuple[int, int] | None = None
+
+    def see(self, info: Mapping[str, Any]) -> None:
+        """The message info of one message (rclpy's: sequence number, source timestamp)."""
+        seq = info.get("publication_sequence_number")
+        if not seq:  # a middleware that does not number its messages
+            return
+        last, self._last = self._last, seq
+        if last is not None and seq > last:
+            lost = seq - last - 1
+            if self._first is not None:
+                lost += self._before_first(seq, info["source_timestamp"])
+            if lost:
+                self._events.lost += lost
+        elif seq > 1:
+            self._first = (seq, info["source_timestamp"])
+
+    def _before_first(self, seq: int, source_ns: int) -> int:
+        first_seq, first_ns = self._first or (seq, source_ns)
+        self._first = None
+        if source_ns <= first_ns:
+            return 0
+        period_ns = (source_ns - first_ns) / (seq - first_seq)
+        published_since = int((first_ns - self._since_ns) / period_ns)
+        return min(first_seq - 1, max(0, published_since))
+
+
+class WithInfo:
+    """A subscription callback taking each message with its message info.
+
+    rclpy calls a callback of two parameters with (message, info); the events executor of
+    rclpy 7.1 passes the pair as one tuple. This takes either.
+    """
+
+    __signature__ = inspect.Signature(
+        [inspect.Parameter(n, inspect.Parameter.POSITIONAL_ONLY) for n in ("message", "info")]
+    )
+
+    def __init__(self, callback: Callable[[bytes, Mapping[str, Any]], None]) -> None:
+        self._callback = callback
+
+    def __call__(self, *args: Any) -> None:
+        message, info = args if len(args) == 2 else args[0]
+        self._callback(message, info)
 
 
 def steady_timer(node: Node, callback: Callable[[], None]) -> Timer:
@@ -427,12 +496,13 @@ class SensorSubscriptions:
         self._on_imu = on_imu
         self._mag_subscription: Subscription | None = None
         self.start_mag()
+        self._imu_missed = MissedMessages(events)
         node.create_subscription(
             Imu,
             "imu/data_raw",
-            self._imu_raw,
+            WithInfo(self._imu_raw),
             SENSOR_QOS,
-            event_callbacks=events.subscription(),
+            event_callbacks=events.subscription(count_lost=False),
             raw=True,
         )
 
@@ -448,12 +518,13 @@ class SensorSubscriptions:
         stamps still pair as the bag reader does while the executor alternates the two.
         """
         if self._mag_subscription is None:
+            self._mag_missed = MissedMessages(self._events)
             self._mag_subscription = self._node.create_subscription(
                 MagneticField,
                 "imu/mag",
-                self._mag_raw,
+                WithInfo(self._mag_raw),
                 SENSOR_QOS,
-                event_callbacks=self._events.subscription(),
+                event_callbacks=self._events.subscription(count_lost=False),
                 raw=True,
             )
 
@@ -464,14 +535,16 @@ class SensorSubscriptions:
             self._mag_subscription = None
             self._mag.clear()
 
-    def _imu_raw(self, raw: bytes) -> None:
+    def _imu_raw(self, raw: bytes, info: Mapping[str, Any]) -> None:
+        self._imu_missed.see(info)
         decoded = self._imu_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, Imu)
         stamp, v, frame_id = decoded
         self._on_imu(stamp, v[13:16], v[25:28], frame_id)
 
-    def _mag_raw(self, raw: bytes) -> None:
+    def _mag_raw(self, raw: bytes, info: Mapping[str, Any]) -> None:
+        self._mag_missed.see(info)
         decoded = self._mag_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, MagneticField)

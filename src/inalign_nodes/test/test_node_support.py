@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -197,3 +199,77 @@ def test_spinning_ends_on_stop_and_on_the_contexts_shutdown(ending: str) -> None
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize("executor_kind", ["events", "single"])
+def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost(
+    executor_kind: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A driver restarted while the filters run: its first messages go out before the
+    filters' subscriptions have matched it, and no middleware event reports them."""
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    from inalign_nodes.node_support import QosEvents, SensorSubscriptions, make_executor
+
+    monkeypatch.setenv("INALIGN_EXECUTOR", executor_kind)
+    reliable = QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+    )
+    contexts: list[Context] = []
+
+    def participant() -> Context:  # a process of its own, as far as discovery goes
+        context = Context()
+        rclpy.init(context=context)
+        contexts.append(context)
+        return context
+
+    listener = rclpy.create_node("filter", context=participant())
+    events = QosEvents(listener)
+    stamps: list[float] = []
+    SensorSubscriptions(listener, lambda t, *_: stamps.append(t), MagPairing(), events)
+    executor = make_executor(listener.context)
+    executor.add_node(listener)
+    published = 0
+
+    def publish(publisher: Any, count: int) -> None:
+        nonlocal published
+        for _ in range(count):
+            message = Imu()
+            message.header.stamp.sec = 1000 + published
+            publisher.publish(message)
+            published += 1
+
+    def spin_until(done: Callable[[], bool]) -> None:
+        deadline = time.monotonic() + 30.0
+        while not done() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+
+    try:
+        first = rclpy.create_node("driver", context=participant())
+        publisher = first.create_publisher(Imu, "imu/data_raw", reliable)
+        spin_until(lambda: publisher.get_subscription_count() > 0)
+        publish(publisher, 40)
+        spin_until(lambda: len(stamps) == published)
+        first.destroy_node()
+        # The restarted driver publishes at once, long before discovery can match it.
+        second = rclpy.create_node("driver", context=participant())
+        publisher = second.create_publisher(Imu, "imu/data_raw", reliable)
+        publish(publisher, 30)
+        spin_until(lambda: publisher.get_subscription_count() > 0)
+        time.sleep(0.05)
+        publish(publisher, 20)
+        spin_until(lambda: len(stamps) + events.lost >= published)
+        assert stamps[:40] == [1000.0 + k for k in range(40)]
+        assert events.lost >= 1, "the restarted driver's first messages all arrived"
+        assert len(stamps) + events.lost == published == 90
+        second.destroy_node()
+    finally:
+        executor.shutdown()
+        listener.destroy_node()
+        for context in contexts:
+            rclpy.try_shutdown(context=context)
