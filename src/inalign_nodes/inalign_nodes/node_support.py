@@ -31,6 +31,7 @@ from rclpy.event_handler import (
     PublisherEventCallbacks,
     QoSMessageLostInfo,
     QoSRequestedIncompatibleQoSInfo,
+    QoSSubscriptionMatchedInfo,
     SubscriptionEventCallbacks,
 )
 from rclpy.exceptions import ParameterException
@@ -268,14 +269,15 @@ class QosEvents:
             )
         )
 
-    def subscription(self, count_lost: bool = True) -> SubscriptionEventCallbacks:
-        """The callbacks of a subscription; ``count_lost=False`` where the subscription counts
-        its losses from sequence numbers (:class:`MissedMessages`), not to count them twice."""
+    def subscription(self, missed: MissedMessages | None = None) -> SubscriptionEventCallbacks:
+        """The callbacks of a subscription; one that counts its losses from sequence numbers
+        (``missed``) takes no message-lost events, not to count them twice."""
         return SubscriptionEventCallbacks(
             incompatible_qos=lambda info: self._incompatible(
                 "a publisher offers a QoS this subscription cannot accept", info
             ),
-            message_lost=self._lost if count_lost else None,
+            message_lost=self._lost if missed is None else None,
+            matched=None if missed is None else missed.matched,
         )
 
 
@@ -284,12 +286,14 @@ class MissedMessages:
     found from the publishers' sequence numbers, added to ``events.lost``.
 
     DDS numbers each publisher's messages from 1. A number more than one past the previous
-    one means messages lost on the way. A number at or below the previous one is a new
-    publisher (a restarted driver): the messages it published before this subscription
-    matched it never arrive, and no middleware event reports them. Those published after
-    this subscription was created count as lost: how many, the first message's source time
-    tells, at the publisher's rate as its next message shows (all of them for a publisher
-    that appeared later than the subscription).
+    one means messages lost on the way. A number at or below the previous one, or one past
+    it after a new publisher matched (:meth:`matched`), starts a new publisher (a restarted
+    driver): the messages it published before this subscription matched it never arrive,
+    and no middleware event reports them. Those published after this subscription was
+    created count as lost: how many, the first message's source time tells, at the
+    publisher's rate as its next message shows (all of them for a publisher that appeared
+    later than the subscription). One publisher at a time is assumed: rclpy's message info
+    does not say which publisher sent a message.
     """
 
     def __init__(self, events: QosEvents) -> None:
@@ -297,25 +301,39 @@ class MissedMessages:
         self._since_ns = time.time_ns()
         self._last: int | None = None
         self._first: tuple[int, int] | None = None
+        self._matches = 0
+        self._new_publisher = False
+
+    def matched(self, info: QoSSubscriptionMatchedInfo) -> None:
+        """The subscription's matched event: a publisher came (or went)."""
+        if info.total_count > self._matches:
+            self._matches = info.total_count
+            self._new_publisher = True
 
     def see(self, info: Mapping[str, Any]) -> None:
         """The message info of one message (rclpy's: sequence number, source timestamp)."""
         seq = info.get("publication_sequence_number")
         if not seq:  # a middleware that does not number its messages
             return
+        source_ns = info["source_timestamp"]
+        lost = 0
+        first, self._first = self._first, None
+        if first is not None and seq > first[0]:
+            lost += self._before(first, seq, source_ns)
         last, self._last = self._last, seq
-        if last is not None and seq > last:
-            lost = seq - last - 1
-            if self._first is not None:
-                lost += self._before_first(seq, info["source_timestamp"])
-            if lost:
-                self._events.lost += lost
-        elif seq > 1:
-            self._first = (seq, info["source_timestamp"])
+        new, self._new_publisher = self._new_publisher, False
+        if last is None or seq <= last or (new and seq != last + 1):
+            if seq > 1:
+                self._first = (seq, source_ns)
+        else:
+            lost += seq - last - 1
+        if lost:
+            self._events.lost += lost
 
-    def _before_first(self, seq: int, source_ns: int) -> int:
-        first_seq, first_ns = self._first or (seq, source_ns)
-        self._first = None
+    def _before(self, first: tuple[int, int], seq: int, source_ns: int) -> int:
+        """Of the messages a publisher sent before its first one here (``first``: sequence
+        number, source time), those sent since this subscription was created."""
+        first_seq, first_ns = first
         if source_ns <= first_ns:
             return 0
         period_ns = (source_ns - first_ns) / (seq - first_seq)
@@ -502,7 +520,7 @@ class SensorSubscriptions:
             "imu/data_raw",
             WithInfo(self._imu_raw),
             SENSOR_QOS,
-            event_callbacks=events.subscription(count_lost=False),
+            event_callbacks=events.subscription(self._imu_missed),
             raw=True,
         )
 
@@ -524,7 +542,7 @@ class SensorSubscriptions:
                 "imu/mag",
                 WithInfo(self._mag_raw),
                 SENSOR_QOS,
-                event_callbacks=self._events.subscription(count_lost=False),
+                event_callbacks=self._events.subscription(self._mag_missed),
                 raw=True,
             )
 

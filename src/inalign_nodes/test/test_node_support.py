@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -201,12 +200,42 @@ def test_spinning_ends_on_stop_and_on_the_contexts_shutdown(ending: str) -> None
         rclpy.try_shutdown(context=context)
 
 
-@pytest.mark.parametrize("executor_kind", ["events", "single"])
+# The restarted driver: a process of its own (discovery across processes takes far longer
+# than its first burst), with a short history (what a writer still holds when a reader
+# matches may reach it).
+_RESTARTED_DRIVER = """
+import sys, time, rclpy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Imu
+first, burst, later = (int(a) for a in sys.argv[1:4])
+rclpy.init()
+node = rclpy.create_node("driver")
+qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+publisher = node.create_publisher(Imu, "imu/data_raw", qos)
+message = Imu()
+for k in range(first, first + burst + later):
+    if k == first + burst:
+        deadline = time.monotonic() + 30.0
+        while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    message.header.stamp.sec = k
+    publisher.publish(message)
+time.sleep(1.0)
+"""
+
+
+# The events executor serves the new publisher's matched event before its first message; the
+# SingleThreadedExecutor may not, and tells a new publisher by its sequence numbers starting
+# over (a driver that ran longer than the new one did before it matched).
+@pytest.mark.parametrize(("executor_kind", "before"), [("events", 40), ("single", 300)])
 def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost(
-    executor_kind: str, monkeypatch: pytest.MonkeyPatch
+    executor_kind: str, before: int, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A driver restarted while the filters run: its first messages go out before the
     filters' subscriptions have matched it, and no middleware event reports them."""
+    import subprocess
+    import sys
     import time
 
     import rclpy
@@ -217,59 +246,51 @@ def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost
     from inalign_nodes.node_support import QosEvents, SensorSubscriptions, make_executor
 
     monkeypatch.setenv("INALIGN_EXECUTOR", executor_kind)
-    reliable = QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
-    )
-    contexts: list[Context] = []
-
-    def participant() -> Context:  # a process of its own, as far as discovery goes
-        context = Context()
-        rclpy.init(context=context)
-        contexts.append(context)
-        return context
-
-    listener = rclpy.create_node("filter", context=participant())
+    context = Context()
+    rclpy.init(context=context)
+    listener = rclpy.create_node("filter", context=context)
     events = QosEvents(listener)
     stamps: list[float] = []
     SensorSubscriptions(listener, lambda t, *_: stamps.append(t), MagPairing(), events)
-    executor = make_executor(listener.context)
+    executor = make_executor(context)
     executor.add_node(listener)
-    published = 0
-
-    def publish(publisher: Any, count: int) -> None:
-        nonlocal published
-        for _ in range(count):
-            message = Imu()
-            message.header.stamp.sec = 1000 + published
-            publisher.publish(message)
-            published += 1
 
     def spin_until(done: Callable[[], bool]) -> None:
         deadline = time.monotonic() + 30.0
         while not done() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.02)
 
+    restarted: subprocess.Popen[bytes] | None = None
     try:
-        first = rclpy.create_node("driver", context=participant())
-        publisher = first.create_publisher(Imu, "imu/data_raw", reliable)
+        first = rclpy.create_node("driver", context=context)
+        publisher = first.create_publisher(
+            Imu,
+            "imu/data_raw",
+            QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+            ),
+        )
         spin_until(lambda: publisher.get_subscription_count() > 0)
-        publish(publisher, 40)
-        spin_until(lambda: len(stamps) == published)
+        message = Imu()
+        for k in range(before):
+            message.header.stamp.sec = k
+            publisher.publish(message)
+        spin_until(lambda: len(stamps) == before)
         first.destroy_node()
-        # The restarted driver publishes at once, long before discovery can match it.
-        second = rclpy.create_node("driver", context=participant())
-        publisher = second.create_publisher(Imu, "imu/data_raw", reliable)
-        publish(publisher, 30)
-        spin_until(lambda: publisher.get_subscription_count() > 0)
-        time.sleep(0.05)
-        publish(publisher, 20)
+        burst, later = 200, 20
+        restarted = subprocess.Popen(
+            [sys.executable, "-c", _RESTARTED_DRIVER, str(before), str(burst), str(later)]
+        )
+        published = before + burst + later
         spin_until(lambda: len(stamps) + events.lost >= published)
-        assert stamps[:40] == [1000.0 + k for k in range(40)]
+        restarted.wait(timeout=60.0)
+        assert stamps[:before] == [float(k) for k in range(before)]
         assert events.lost >= 1, "the restarted driver's first messages all arrived"
-        assert len(stamps) + events.lost == published == 90
-        second.destroy_node()
+        assert len(stamps) + events.lost == published
     finally:
+        if restarted is not None and restarted.poll() is None:
+            restarted.kill()
+            restarted.wait()
         executor.shutdown()
         listener.destroy_node()
-        for context in contexts:
-            rclpy.try_shutdown(context=context)
+        rclpy.try_shutdown(context=context)
