@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
@@ -25,3 +26,13 @@ def shared_data(*parts: str) -> Path:
     if not path.exists():
         pytest.skip(f"{path} is absent (only development checkouts have ../shared)")
     return path
+
+
+def installed_environment() -> dict[str, str]:
+    """The environment of an executable run as `ros2 run` runs it: the installed packages
+    first on its path, its output unbuffered."""
+    env = dict(os.environ)
+    installed = sorted(str(p) for p in INSTALL.glob("*/lib/python3*/site-packages"))
+    env["PYTHONPATH"] = os.pathsep.join([*installed, env.get("PYTHONPATH", "")])
+    env["PYTHONUNBUFFERED"] = "1"
+    return env

@@ -8,7 +8,6 @@ listens, from its own ROS context.
 from __future__ import annotations
 
 import math
-import os
 import signal
 import subprocess
 import time
@@ -26,7 +25,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSProfile
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import Imu
-from support import INSTALL, executable
+from support import executable, installed_environment
 
 from inalign_core.rotation import quat_from_xyzw, quat_to_euler
 from inalign_nodes.bagio import typestore
@@ -47,21 +46,13 @@ class Process:
         return self.stderr_path.read_text(errors="replace")
 
 
-def _environment() -> dict[str, str]:
-    env = dict(os.environ)
-    installed = sorted(str(p) for p in INSTALL.glob("*/lib/python3*/site-packages"))
-    env["PYTHONPATH"] = os.pathsep.join([*installed, env.get("PYTHONPATH", "")])
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
 class Processes:
     """Started processes; all of them get SIGINT at the end."""
 
     def __init__(self, tmp_path: Path) -> None:
         self.tmp_path = tmp_path
         self.started: list[Process] = []
-        self.env = _environment()
+        self.env = installed_environment()
 
     def start(self, package: str, name: str, *args: str) -> Process:
         stderr_path = self.tmp_path / f"{name}.stderr"

@@ -16,7 +16,8 @@ PACKAGES = ("inalign_core", "gx2_driver", "inalign_nodes")
 
 
 def _console_scripts(package: str) -> dict[str, str]:
-    """name -> module:function of the package's setup.py console scripts."""
+    """name -> what runs it: the package's setup.py console scripts (module:function) and
+    scripts (their file)."""
     tree = ast.parse((REPO_ROOT / "src" / package / "setup.py").read_text())
     scripts: dict[str, str] = {}
     for node in ast.walk(tree):
@@ -28,6 +29,13 @@ def _console_scripts(package: str) -> dict[str, str]:
                         assert isinstance(item, ast.Constant)
                         name, target = (part.strip() for part in str(item.value).split("="))
                         scripts[name] = target
+        if isinstance(node, ast.keyword) and node.arg == "scripts":
+            assert isinstance(node.value, ast.List)
+            for item in node.value.elts:
+                assert isinstance(item, ast.Constant)
+                path = REPO_ROOT / "src" / package / str(item.value)
+                assert path.is_file() and path.stat().st_mode & 0o111, path
+                scripts[path.name] = str(item.value)
     return scripts
 
 

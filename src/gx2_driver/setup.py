@@ -22,10 +22,8 @@ setup(
     maintainer_email="dev@inalign.invalid",
     description="MicroStrain 3DM-GX2 protocol, serial device, emulator and ROS 2 node",
     license="Apache-2.0",
-    entry_points={
-        "console_scripts": [
-            "gx2_node = gx2_driver.node:main",
-            "gx2_emulator = gx2_driver.emulator:main",
-        ],
-    },
+    # The executables are small scripts, not console-script entry points: a generated entry
+    # point looks itself up in the installed metadata and imports its module before any
+    # code of ours runs, while these note SIGINT and SIGTERM first (gx2_driver.startup).
+    scripts=["scripts/gx2_node", "scripts/gx2_emulator"],
 )

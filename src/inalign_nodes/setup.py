@@ -23,14 +23,15 @@ setup(
     maintainer_email="dev@inalign.invalid",
     description="ROS 2 nodes and the inalign command of inalign",
     license="Apache-2.0",
-    entry_points={
-        "console_scripts": [
-            "inalign = inalign_nodes.cli:main",
-            "alignment_node = inalign_nodes.alignment_node:main",
-            "strapdown_node = inalign_nodes.strapdown_node:main",
-            "inalign_graph = inalign_nodes.graph:main",
-            "inalign_recorder = inalign_nodes.recorder:main",
-            "inalign_demo = inalign_nodes.demo:main",
-        ],
-    },
+    # The executables are small scripts, not console-script entry points: a generated entry
+    # point looks itself up in the installed metadata and imports its module before any
+    # code of ours runs, while these note SIGINT and SIGTERM first (gx2_driver.startup).
+    scripts=[
+        "scripts/inalign",
+        "scripts/alignment_node",
+        "scripts/strapdown_node",
+        "scripts/inalign_graph",
+        "scripts/inalign_recorder",
+        "scripts/inalign_demo",
+    ],
 )

@@ -28,7 +28,6 @@ import argparse
 import contextlib
 import math
 import os
-import signal
 import struct
 import sys
 import threading
@@ -42,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from gx2_driver import protocol as p
+from gx2_driver import startup
 from gx2_driver.frames import euler_from_m, flu_to_frd, m_from_q_enu_flu
 from inalign_core import earth
 from inalign_core.rotation import euler_to_quat, quat_to_dcm
@@ -843,6 +843,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``gx2_emulator``; runs until SIGINT/SIGTERM or ``--duration``."""
     args = build_parser().parse_args(argv)
+    done = startup.stop_event()
+    if done.is_set():
+        return 0
     try:
         faults = Faults(
             corrupt_every=args.corrupt_every,
@@ -870,13 +873,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EmulatorError as exc:
         print(f"gx2_emulator: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
-
-    def on_signal(_signum: int, _frame: object) -> None:
-        done.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     print(
         f"gx2_emulator: {args.link} -> {emulator.slave_name} ({args.scenario}, "
         f"{args.rate:g} Hz, speed {args.speed:g})",

@@ -6,20 +6,25 @@ import gc
 import sys
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 from std_srvs.srv import Trigger
 
 from gx2_driver import messages as m
 from gx2_driver import protocol as p
+from gx2_driver import startup
 from gx2_driver.device import Gx2ConfigError, Gx2Device, Gx2Error, Gx2Event, Gx2Sample
 
 RECORDS = {"C2": 0xC2, "C8": 0xC8, "CB": 0xCB, "CC": 0xCC, "D3": 0xD3}
@@ -35,18 +40,70 @@ DEFAULT_STDDEV = {
 }
 
 
-def _descriptor(
-    description: str,
-    read_only: bool = False,
-    low: float | None = None,
-    high: float | None = None,
-) -> ParameterDescriptor:
-    descriptor = ParameterDescriptor(description=description, read_only=read_only)
-    if low is not None and high is not None:
-        descriptor.floating_point_range = [
-            FloatingPointRange(from_value=low, to_value=high, step=0.0)
-        ]
-    return descriptor
+@dataclass(frozen=True)
+class _Param:
+    """One parameter of the node: name, default (its type is the parameter's), text, range."""
+
+    name: str
+    default: str | int | float | bool
+    description: str
+    read_only: bool = True
+    low: float | None = None
+    high: float | None = None
+
+    def descriptor(self) -> ParameterDescriptor:
+        descriptor = ParameterDescriptor(description=self.description, read_only=self.read_only)
+        if self.low is not None and self.high is not None:
+            descriptor.floating_point_range = [
+                FloatingPointRange(from_value=self.low, to_value=self.high, step=0.0)
+            ]
+        return descriptor
+
+
+PARAMETERS = (
+    _Param("port", "/dev/ttyUSB0", "serial device"),
+    _Param("baudrate", p.BAUDRATE, "serial baud rate"),
+    _Param(
+        "record",
+        "CB",
+        "streamed record: CB accel+rate+mag, C2 accel+rate, C8 accel+rate+orientation, "
+        "CC accel+rate+mag+orientation, D3 delta angle+velocity+mag",
+    ),
+    _Param(
+        "rate_hz",
+        0.0,
+        "data rate to program into the device, Hz; 0 keeps the device's own",
+        low=0.0,
+        high=1000.0,
+    ),
+    _Param("frame_id", "imu_link", "frame of the IMU"),
+    _Param(
+        "use_enu_frame",
+        True,
+        "true: REP-103 FLU body / ENU world; false: the device's FRD / NED axes in frame "
+        "<frame_id>_ned",
+    ),
+    *(
+        _Param(name, default, f"{name} (REP-145), SI units", read_only=False, low=0.0, high=1e3)
+        for name, default in DEFAULT_STDDEV.items()
+    ),
+    _Param(
+        "time_offset",
+        0.0,
+        "offset added to every stamp, s",
+        read_only=False,
+        low=-10.0,
+        high=10.0,
+    ),
+    _Param("timestamp_source", "device", "device (timer through a drift filter) or host"),
+    _Param(
+        "device_time_scale",
+        1.0,
+        "device seconds per host second: 1 for a real unit (the emulator's --speed)",
+        low=0.01,
+        high=100.0,
+    ),
+)
 
 
 class Gx2Node(Node):
@@ -54,78 +111,19 @@ class Gx2Node(Node):
 
     def __init__(self, **kwargs: object) -> None:
         super().__init__("gx2_node", **kwargs)  # type: ignore[arg-type]
-        declare = self.declare_parameter
-        self.port = str(
-            declare("port", "/dev/ttyUSB0", _descriptor("serial device", read_only=True)).value
-        )
-        baudrate = int(
-            declare("baudrate", p.BAUDRATE, _descriptor("serial baud rate", read_only=True)).value
-        )
-        record_name = str(
-            declare(
-                "record",
-                "CB",
-                _descriptor(
-                    "streamed record: CB accel+rate+mag, C2 accel+rate, C8 accel+rate+orientation,"
-                    " CC accel+rate+mag+orientation, D3 delta angle+velocity+mag",
-                    read_only=True,
-                ),
-            ).value
-        ).upper()
-        rate_hz = float(
-            declare(
-                "rate_hz",
-                0.0,
-                _descriptor(
-                    "data rate to program into the device, Hz; 0 keeps the device's own",
-                    read_only=True,
-                    low=0.0,
-                    high=1000.0,
-                ),
-            ).value
-        )
-        self.frame_id = str(
-            declare("frame_id", "imu_link", _descriptor("frame of the IMU", read_only=True)).value
-        )
-        self.use_enu = bool(
-            declare(
-                "use_enu_frame",
-                True,
-                _descriptor(
-                    "true: REP-103 FLU body / ENU world; false: the device's FRD / NED axes in "
-                    "frame <frame_id>_ned",
-                    read_only=True,
-                ),
-            ).value
-        )
-        for name, default in DEFAULT_STDDEV.items():
-            declare(name, default, _descriptor(f"{name} (REP-145), SI units", low=0.0, high=1e3))
-        time_offset = float(
-            declare(
-                "time_offset",
-                0.0,
-                _descriptor("offset added to every stamp, s", low=-10.0, high=10.0),
-            ).value
-        )
-        source = str(
-            declare(
-                "timestamp_source",
-                "device",
-                _descriptor("device (timer through a drift filter) or host", read_only=True),
-            ).value
-        )
-        time_scale = float(
-            declare(
-                "device_time_scale",
-                1.0,
-                _descriptor(
-                    "device seconds per host second: 1 for a real unit (the emulator's --speed)",
-                    read_only=True,
-                    low=0.01,
-                    high=100.0,
-                ),
-            ).value
-        )
+        value = {
+            spec.name: self.declare_parameter(spec.name, spec.default, spec.descriptor()).value
+            for spec in PARAMETERS
+        }
+        self.port = str(value["port"])
+        baudrate = int(value["baudrate"])
+        record_name = str(value["record"]).upper()
+        rate_hz = float(value["rate_hz"])
+        self.frame_id = str(value["frame_id"])
+        self.use_enu = bool(value["use_enu_frame"])
+        time_offset = float(value["time_offset"])
+        source = str(value["timestamp_source"])
+        time_scale = float(value["device_time_scale"])
         if record_name not in RECORDS:
             raise Gx2ConfigError(
                 f"record {record_name!r} is not one of {', '.join(sorted(RECORDS))}"
@@ -311,24 +309,54 @@ class Gx2Node(Node):
         super().destroy_node()
 
 
+DESCRIPTION = (
+    "The ROS 2 driver of a MicroStrain 3DM-GX2 / Inertia-Link on a serial port: publishes "
+    "imu/data_raw, imu/mag, imu/data (records with the orientation) and /diagnostics, "
+    "serves imu/capture_gyro_bias. Runs until SIGINT or SIGTERM."
+)
+STARTUP_ERRORS: tuple[type[BaseException], ...] = (Gx2ConfigError, ParameterException)
+# How often the spinning executable looks whether it was asked to stop, s.
+STOP_POLL_S = 0.1
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """`ros2 run gx2_driver gx2_node`: runs until Ctrl-C, then stops the device cleanly."""
-    rclpy.init(args=list(argv) if argv is not None else sys.argv)
-    node: Gx2Node | None = None
+    """`ros2 run gx2_driver gx2_node`: runs until SIGINT or SIGTERM, then stops the reader
+    thread (its last records still published) before the node and the context go."""
+    listing = startup.parameter_lines([(s.name, s.default, s.description) for s in PARAMETERS])
+    args = startup.node_arguments("gx2_node", DESCRIPTION, listing, argv)
+    if isinstance(args, int):
+        return args
+    stop = startup.stop_event()
+    if stop.is_set():
+        return 0
     try:
-        node = Gx2Node()
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as error:
+        print(f"gx2_node: {startup.rcl_error_text(error)}", file=sys.stderr)
+        return 1
+    node: Gx2Node | None = None
+    executor: MultiThreadedExecutor | None = None
+    try:
+        try:
+            node = Gx2Node()
+        except STARTUP_ERRORS as error:
+            print(f"gx2_node: {error}", file=sys.stderr)
+            return 1
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
+        executor.context.on_shutdown(stop.set)
         # What start-up made stays for the process's life: out of the collector's passes.
         gc.collect()
         gc.freeze()
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=STOP_POLL_S)
+    except ExternalShutdownException:
         pass
-    except Gx2ConfigError as error:
-        print(f"gx2_node: {error}", file=sys.stderr)
-        return 1
     finally:
+        if node is not None:
+            node.device.stop()
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
         if node is not None:
             node.destroy_node()
         try_shutdown()

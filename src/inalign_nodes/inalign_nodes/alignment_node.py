@@ -259,7 +259,12 @@ def _result_values(result: AlignmentResult) -> dict[str, object]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """`ros2 run inalign_nodes alignment_node`."""
-    return run_nodes("alignment_node", [AlignmentNode], argv)
+    description = (
+        "Initial alignment of the IMU on imu/data_raw and imu/mag: waits for rest, coarse "
+        "then fine alignment, and publishes alignment/result and alignment/initial_pose "
+        "(latched) and /diagnostics; service alignment/restart. Runs until SIGINT or SIGTERM."
+    )
+    return run_nodes("alignment_node", description, params.ALIGNMENT_PARAMS, [AlignmentNode], argv)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,8 @@
-"""The `inalign` command: one entry point for replay, allan, calibrate, simulate and report."""
+"""The `inalign` command: one entry point for replay, allan, calibrate, simulate and report.
+
+SIGINT and SIGTERM interrupt a command wherever it is, as Ctrl-C does, and leave no output:
+exit status 130 and 143.
+"""
 
 from __future__ import annotations
 
@@ -6,21 +10,40 @@ import argparse
 import gc
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import NoReturn
 
+from gx2_driver import startup
+
 EXIT_OK = 0
 EXIT_BAD_INPUT = 1
 EXIT_ALIGNMENT_FAILED = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 128 + signal.SIGINT
 
 
 class CliError(Exception):
     """A problem the user can fix (bad file, missing topic, wrong option): one line, exit 1."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM, raised wherever the command is (``signum`` says which)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _interrupt(signum: int, _frame: object) -> None:
+    # Once: a second signal does not break off the clean-up the first one started.
+    for other in startup.SIGNALS:
+        signal.signal(other, signal.SIG_IGN)
+    raise Interrupted(signum)
 
 
 def user_errors() -> tuple[type[BaseException], ...]:
@@ -97,9 +120,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one `inalign` command; user errors end in one line on stderr and exit status 1."""
+    handling = threading.current_thread() is threading.main_thread()
+    previous = {signum: signal.getsignal(signum) for signum in startup.SIGNALS}
     try:
+        if handling:
+            for signum in startup.SIGNALS:
+                signal.signal(signum, _interrupt)
         return _main(argv)
     finally:
+        if handling:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
         if argv is None:
             # The program ends here and the system takes back its memory: the collector
             # need not walk every object at exit (numba's alone take a quarter of a second).
@@ -107,20 +138,27 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    errors = user_errors()
+    command = "inalign"
     try:
-        run: Command = args.run
-        return run(args)
-    except errors as error:
-        print(f"inalign {args.command}: {error}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"inalign {args.command}: interrupted, no output written", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except BrokenPipeError:
-        return EXIT_BAD_INPUT
+        early = startup.received()
+        if early is not None:  # before these handlers were in place (the imports)
+            raise Interrupted(early)
+        args = build_parser().parse_args(argv)
+        command = f"inalign {args.command}"
+        errors = user_errors()
+        try:
+            run: Command = args.run
+            return run(args)
+        except errors as error:
+            print(f"{command}: {error}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        except BrokenPipeError:
+            return EXIT_BAD_INPUT
+    except KeyboardInterrupt as interruption:
+        signum = getattr(interruption, "signum", signal.SIGINT)
+        what = "interrupted" if signum == signal.SIGINT else "terminated"
+        print(f"{command}: {what}, no output written", file=sys.stderr)
+        return 128 + signum
 
 
 if __name__ == "__main__":

@@ -64,6 +64,7 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
+from gx2_driver import startup
 from inalign_core.rotation import quat_from_xyzw, quat_to_euler, quat_to_xyzw
 from inalign_core.types import FloatArray
 
@@ -1102,6 +1103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     stop = StopRequest()
     stop.install()
+    if stop.signal is None:  # one that came while the modules loaded (gx2_driver.startup)
+        stop.signal = startup.received()
     try:
         cfg = _config(args)
         return run_demo(cfg, stop)

@@ -13,7 +13,6 @@ import gc
 import inspect
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -36,6 +35,7 @@ from rclpy.event_handler import (
 )
 from rclpy.exceptions import ParameterException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -46,6 +46,7 @@ from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 
+from gx2_driver import startup
 from inalign_core import filter_kernels, strapdown
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
@@ -381,37 +382,57 @@ def fmt3(values: Sequence[float] | FloatArray, digits: int = 6) -> str:
     return "[" + ", ".join(fmt(float(v), digits) for v in values) + "]"
 
 
+class StartupError(Exception):
+    """An executable cannot start (rcl refused its arguments); the message says why."""
+
+
 CONFIG_ERRORS: tuple[type[BaseException], ...] = (
+    StartupError,
     ParameterException,
     ParameterFileError,
     ValueError,
 )
 
 
-def init_ros(argv: Sequence[str] | None) -> threading.Event:
-    """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event.
+def parameter_help(specs: Sequence[ParamSpec]) -> str:
+    """The parameter list of a node's --help, from its specs."""
+    listed = []
+    for spec in specs:
+        text = spec.description
+        if spec.choices:
+            text += f" (one of: {', '.join(spec.choices)})"
+        elif spec.low is not None and spec.high is not None:
+            text += f" (within {spec.low:g}..{spec.high:g})"
+        listed.append((spec.name, spec.default, text))
+    return startup.parameter_lines(listed)
 
-    The strapdown, the filter epochs and the outputs run compiled when numba is installed
-    (far fewer numpy calls per sample than the plain code); they are compiled, or loaded from
-    numba's cache, here, before any callback runs, not in the first callbacks.
+
+def init_ros(args: Sequence[str], kernels: bool = True) -> threading.Event:
+    """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event (from the
+    program's first line on: :mod:`gx2_driver.startup`).
+
+    With ``kernels``, the strapdown, the filter epochs and the outputs run compiled when
+    numba is installed (far fewer numpy calls per sample than the plain code); they are
+    compiled, or loaded from numba's cache, here, before any callback runs, not in the first
+    callbacks.
 
     rclpy's own handlers shut the context down from under a running executor, whose take
     of a message then fails with a traceback; here the spin loop sees the event, returns,
     and the caller destroys the nodes and shuts down in order.
+
+    Raises
+    ------
+    StartupError
+        rcl refused to start (what it said, on one line).
     """
-    rclpy.init(
-        args=list(argv) if argv is not None else sys.argv,
-        signal_handler_options=SignalHandlerOptions.NO,
-    )
-    strapdown.use_compiled("compiled")
-    filter_kernels.warm_up()
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = startup.stop_event()
+    try:
+        rclpy.init(args=list(args), signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as error:
+        raise StartupError(startup.rcl_error_text(error)) from None
+    if kernels:
+        strapdown.use_compiled("compiled")
+        filter_kernels.warm_up()
     return stop
 
 
@@ -458,17 +479,27 @@ def spin(executor: Executor, stop: threading.Event) -> None:
 
 
 def run_nodes(
-    name: str, factories: Sequence[Callable[[], Node]], argv: Sequence[str] | None = None
+    name: str,
+    description: str,
+    specs: Sequence[ParamSpec],
+    factories: Sequence[Callable[[], Node]],
+    argv: Sequence[str] | None = None,
 ) -> int:
-    """`ros2 run` entry: create the nodes, spin until Ctrl-C, then shut down without a trace.
+    """`ros2 run` entry: create the nodes, spin until SIGINT or SIGTERM, then shut down
+    without a trace; ``--help`` prints the usage, ``description`` and the parameters.
 
-    A configuration the nodes refuse (wrong parameter type or value, unreadable calibration)
-    ends in one line on stderr and exit status 1.
+    A configuration the nodes refuse (wrong parameter type or value, a parameter file that
+    does not parse, an unreadable calibration) ends in one line on stderr and exit status 1.
     """
-    stop = init_ros(argv)
+    args = startup.node_arguments(name, description, parameter_help(specs), argv)
+    if isinstance(args, int):
+        return args
     nodes: list[Node] = []
     try:
         try:
+            stop = init_ros(args)
+            if stop.is_set():
+                return 0
             for factory in factories:
                 nodes.append(factory())
         except CONFIG_ERRORS as error:

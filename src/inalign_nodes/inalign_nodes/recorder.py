@@ -22,8 +22,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import try_shutdown
 
+from gx2_driver.startup import node_arguments, parameter_lines
 from inalign_nodes.bagio import BagError, BagWriter, typestore
-from inalign_nodes.node_support import init_ros, spin
+from inalign_nodes.node_support import CONFIG_ERRORS, init_ros, spin
 
 DEFAULT_TOPICS = [
     "/imu/data_raw",
@@ -35,6 +36,16 @@ DEFAULT_TOPICS = [
     "/diagnostics",
 ]
 DISCOVERY_PERIOD_S = 0.2
+PARAMETERS = (
+    ("topics", DEFAULT_TOPICS, "topics to record (absolute names)"),
+    ("output", "inalign_recording", "bag directory to create"),
+    ("storage", "mcap", "mcap or sqlite3"),
+)
+STARTUP_ERRORS: tuple[type[BaseException], ...] = (BagError, *CONFIG_ERRORS)
+DESCRIPTION = (
+    "Records the listed topics into a rosbag2 (mcap or sqlite3), each message as received, "
+    "stamped with its receive time; closed on SIGINT or SIGTERM."
+)
 
 
 def message_class(msgtype: str) -> Any:
@@ -48,20 +59,15 @@ class RecorderNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("inalign_recorder", **kwargs)
-        read_only = ParameterDescriptor(read_only=True)
-        topics = self.declare_parameter(
-            "topics",
-            DEFAULT_TOPICS,
-            ParameterDescriptor(description="topics to record (absolute names)", read_only=True),
-        ).value
-        output = str(
-            self.declare_parameter(
-                "output",
-                "inalign_recording",
-                ParameterDescriptor(description="bag directory to create", read_only=True),
+        value = {
+            name: self.declare_parameter(
+                name, default, ParameterDescriptor(description=text, read_only=True)
             ).value
-        )
-        storage = str(self.declare_parameter("storage", "mcap", read_only).value)
+            for name, default, text in PARAMETERS
+        }
+        topics = value["topics"]
+        output = str(value["output"])
+        storage = str(value["storage"])
         self.topics = [self.resolve_topic_name(str(t)) for t in topics]
         self.writer = BagWriter(Path(output), storage=storage)
         self.counts: dict[str, int] = {}
@@ -132,22 +138,29 @@ class RecorderNode(Node):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`ros2 run inalign_nodes inalign_recorder --ros-args -p output:=DIR`; stops on Ctrl-C."""
-    stop = init_ros(argv)
+    """`ros2 run inalign_nodes inalign_recorder --ros-args -p output:=DIR`; stops on SIGINT or
+    SIGTERM, closing the bag."""
+    args = node_arguments("inalign_recorder", DESCRIPTION, parameter_lines(PARAMETERS), argv)
+    if isinstance(args, int):
+        return args
     node: RecorderNode | None = None
     status = 0
     try:
         try:
+            stop = init_ros(args, kernels=False)
+            if stop.is_set():
+                return 0
             node = RecorderNode()
-        except (BagError, ValueError) as error:
+        except STARTUP_ERRORS as error:
             print(f"inalign_recorder: {error}", file=sys.stderr)
             return 1
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         spin(executor, stop)
         executor.shutdown()
-    except KeyboardInterrupt:
-        pass
+    except BagError as error:  # the disk filled up, the directory went
+        print(f"inalign_recorder: {error}", file=sys.stderr)
+        status = 1
     finally:
         if node is not None:
             try:

@@ -369,7 +369,12 @@ class StrapdownNode(Node):
 
 def main(argv: Sequence[str] | None = None) -> int:
     """`ros2 run inalign_nodes strapdown_node`."""
-    return run_nodes("strapdown_node", [StrapdownNode], argv)
+    description = (
+        "Strapdown navigation from alignment/result over imu/data_raw and imu/mag: publishes "
+        "odometry/ins, imu/data (to a subscriber) and /diagnostics; service strapdown/reset. "
+        "Runs until SIGINT or SIGTERM."
+    )
+    return run_nodes("strapdown_node", description, params.STRAPDOWN_PARAMS, [StrapdownNode], argv)
 
 
 if __name__ == "__main__":

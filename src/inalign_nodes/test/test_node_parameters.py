@@ -176,4 +176,4 @@ def test_launch_file_starts_the_three_installed_executables_with_its_arguments()
     assert arguments == {"port", "namespace", "params_file"}
     for package, executable, _ in nodes:
         setup = (PACKAGE.parent / package / "setup.py").read_text()
-        assert f'"{executable} = {package}.' in setup, f"{package} has no {executable} script"
+        assert f'"scripts/{executable}"' in setup, f"{package} has no {executable} script"
