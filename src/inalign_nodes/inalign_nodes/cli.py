@@ -1,12 +1,15 @@
 """The `inalign` command: one entry point for replay, allan, calibrate, simulate and report.
 
-SIGINT and SIGTERM interrupt a command wherever it is, as Ctrl-C does, and leave no output:
-exit status 130 and 143.
+Errors the user can act on end in one line and exit status 1, the output file or directory
+never left half-written (:func:`output_path`); a file system that refuses the output (read
+only, full) is one of them. SIGINT and SIGTERM interrupt a command wherever it is, as Ctrl-C
+does, and leave no output either: exit status 130 and 143.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import gc
 import os
 import shutil
@@ -25,6 +28,8 @@ EXIT_OK = 0
 EXIT_BAD_INPUT = 1
 EXIT_ALIGNMENT_FAILED = 2
 EXIT_INTERRUPTED = 128 + signal.SIGINT
+# What writing reports when the place is full or refuses writes, without naming the file.
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS}
 
 
 class CliError(Exception):
@@ -77,8 +82,11 @@ def output_path(path: Path, overwrite: bool = False) -> Iterator[Path]:
     path = path.resolve()
     if path.exists() and not overwrite:
         raise CliError(f"{path} exists already (remove it or choose another output)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.partial-", dir=path.parent))
+    except OSError as error:
+        raise CliError(f"cannot write {path}: {error.strerror or error}") from None
     target = staging / path.name
     try:
         yield target
@@ -88,6 +96,11 @@ def output_path(path: Path, overwrite: bool = False) -> Iterator[Path]:
             else:
                 path.unlink()
         os.replace(target, path)
+    except OSError as error:
+        written = str(error.filename or "")
+        if written.startswith(str(staging)) or error.errno in _WRITE_ERRNOS:
+            raise CliError(f"cannot write {path}: {error.strerror or error}") from None
+        raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 
@@ -153,6 +166,10 @@ def _main(argv: Sequence[str] | None) -> int:
             print(f"{command}: {error}", file=sys.stderr)
             return EXIT_BAD_INPUT
         except BrokenPipeError:
+            return EXIT_BAD_INPUT
+        except OSError as error:
+            where = f"{error.filename}: " if error.filename else ""
+            print(f"{command}: {where}{error.strerror or error}", file=sys.stderr)
             return EXIT_BAD_INPUT
     except KeyboardInterrupt as interruption:
         signum = getattr(interruption, "signum", signal.SIGINT)
