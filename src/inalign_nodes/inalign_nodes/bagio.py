@@ -19,7 +19,9 @@ in one array (:meth:`BagWriter.write_block`): the same bytes the per-message wri
 from __future__ import annotations
 
 import json
+import sqlite3
 import struct
+import sys
 from collections import defaultdict
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -51,6 +53,11 @@ from rosbags.rosbag2 import (
 )
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
+
+if sys.version_info >= (3, 14):
+    from compression import zstd
+else:
+    from backports import zstd
 
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
@@ -152,6 +159,20 @@ class ReadCounts:
     frame_ids: set[str] = field(default_factory=set)
 
 
+# What reading a damaged recording raises besides rosbags' own errors: a compressed file
+# cut short (EOFError, ZstdError), a damaged database, a missing file.
+READ_ERRORS: tuple[type[BaseException], ...] = (
+    AnyReaderError,
+    ReaderError,
+    OSError,
+    ValueError,
+    KeyError,
+    EOFError,
+    zstd.ZstdError,
+    sqlite3.Error,
+)
+
+
 def open_bag(path: Path) -> AnyReader:
     """An open AnyReader of a bag, or BagError naming it; the Jazzy types are built only for
     a bag that carries no message definitions (rosbag2 stores them from Iron on)."""
@@ -164,7 +185,7 @@ def open_bag(path: Path) -> AnyReader:
                 raise
             reader = AnyReader([path], default_typestore=typestore())
             reader.open()
-    except (AnyReaderError, ReaderError, OSError, ValueError, KeyError) as error:
+    except READ_ERRORS as error:
         raise BagError(f"{path}: not a readable rosbag2 recording ({error})") from None
     return reader
 

@@ -186,6 +186,45 @@ def test_bad_input_is_one_line_exit_1_and_no_output(
     assert not list(tmp_path.glob(".out.partial-*"))
 
 
+@pytest.mark.parametrize(
+    ("storage", "compression"),
+    [
+        ("mcap", "file"),
+        ("mcap", "message"),
+        ("mcap", "storage"),
+        ("sqlite3", "file"),
+        ("sqlite3", "message"),
+        ("sqlite3", "none"),
+    ],
+)
+def test_a_compressed_or_plain_bag_cut_in_half_is_one_line_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], storage: str, compression: str
+) -> None:
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+
+    sim = _sim(rest_s=12.0, swing_s=1.0)
+    plain = write_bag(tmp_path / "plain", sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    bag = tmp_path / "bag"
+    writer = Writer(bag, version=9, storage_plugin=StoragePlugin[storage.upper()])
+    if compression != "none":
+        writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with AnyReader([plain], default_typestore=typestore()) as reader, writer:
+        ids = {
+            c.id: writer.add_connection(c.topic, c.msgtype, typestore=typestore())
+            for c in reader.connections
+        }
+        for connection, stamp, raw in reader.messages():
+            writer.write(ids[connection.id], stamp, raw)
+    (stored,) = [p for p in bag.iterdir() if p.name != "metadata.yaml"]
+    stored.write_bytes(stored.read_bytes()[: stored.stat().st_size // 2])
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"))
+    lines = err.strip().splitlines()
+    assert code == cli.EXIT_BAD_INPUT
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert re.match(r"inalign replay: .*(corrupt|not a readable)", lines[0]), lines[0]
+    assert not (tmp_path / "out").exists()
+
+
 def test_existing_output_is_not_overwritten_without_asking(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
