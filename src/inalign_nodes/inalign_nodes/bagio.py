@@ -19,6 +19,7 @@ in one array (:meth:`BagWriter.write_block`): the same bytes the per-message wri
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import struct
 import sys
@@ -36,6 +37,7 @@ import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.interfaces import (
     Connection,
+    ConnectionExtRosbag2,
     Qos,
     QosDurability,
     QosHistory,
@@ -51,6 +53,8 @@ from rosbags.rosbag2 import (
     WriterError,
     storage_mcap,
 )
+from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.rosbag2.storage_sqlite3 import Sqlite3Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -186,7 +190,10 @@ def open_bag(path: Path) -> AnyReader:
             reader = AnyReader([path], default_typestore=typestore())
             reader.open()
     except READ_ERRORS as error:
-        raise BagError(f"{path}: not a readable rosbag2 recording ({error})") from None
+        hint = ""
+        if path.is_dir() and unfinished(path):
+            hint = f"; its writer did not finish: 'inalign reindex {path}' recovers what it holds"
+        raise BagError(f"{path}: not a readable rosbag2 recording ({error}){hint}") from None
     return reader
 
 
@@ -826,6 +833,21 @@ class BagWriter:
     def set_custom_data(self, key: str, value: str) -> None:
         self._writer.set_custom_data(key, value)
 
+    def flush(self) -> None:
+        """Put what was written so far into the file for good: an MCAP chunk is closed and
+        indexed (as when it fills), an sqlite3 transaction committed. After a crash,
+        :func:`reindex` recovers everything up to the last flush."""
+        storage = self._writer.storage
+        try:
+            if isinstance(storage, storage_mcap.McapWriter):
+                if storage.chunk.msgs:
+                    _close_mcap_chunk(storage)
+                storage.bio.flush()
+            elif storage is not None:
+                storage.conn.commit()  # type: ignore[attr-defined]
+        except (OSError, sqlite3.Error) as error:
+            raise BagError(f"{self.path}: cannot write the recording ({error})") from None
+
     def close(self) -> None:
         try:
             self._writer.close()
@@ -837,3 +859,346 @@ class BagWriter:
 
     def __exit__(self, *_: object) -> None:
         self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# Recordings whose writer did not finish
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_SCHEMA_OP, _CHANNEL_OP, _CHUNK_OP = 0x03, 0x04, 0x06
+_CHUNK_INDEX_OP, _STATISTICS_OP, _SUMMARY_OFFSET_OP, _DATA_END_OP, _FOOTER_OP = (
+    0x08,
+    0x0B,
+    0x0E,
+    0x0F,
+    0x02,
+)
+# Records that only come after the data section (its end, the summary, the footer).
+_AFTER_DATA = {0x02, 0x08, 0x0A, 0x0B, 0x0C, 0x0D, 0x0E, 0x0F}
+
+
+@dataclass(frozen=True)
+class Reindexed:
+    """What :func:`reindex` made of a recording: its storage, messages and topics, and the
+    bytes of an unfinished record at the end of the storage file that were left out."""
+
+    storage: str
+    messages: int
+    topics: int
+    dropped_bytes: int
+
+
+def _storage_file(path: Path) -> tuple[Path, str]:
+    files = [p for p in sorted(path.iterdir()) if p.suffix in (".mcap", ".db3")]
+    compressed = [p.name for p in path.iterdir() if p.name.endswith((".mcap.zstd", ".db3.zstd"))]
+    if compressed and not files:
+        raise BagError(
+            f"{path}: {compressed[0]} is compressed, and rosbag2 compresses a file only once "
+            "its recording is closed: nothing to reindex"
+        )
+    if len(files) != 1:
+        found = ", ".join(p.name for p in files) or "none"
+        raise BagError(f"{path}: expected one .mcap or .db3 storage file, found {found}")
+    return files[0], "mcap" if files[0].suffix == ".mcap" else "sqlite3"
+
+
+def unfinished(path: Path) -> bool:
+    """Whether the bag directory ``path`` looks like a recording that was not closed: no
+    metadata.yaml, or an MCAP file without its footer."""
+    try:
+        storage, kind = _storage_file(path)
+    except BagError:
+        return False
+    if not (path / "metadata.yaml").is_file():
+        return True
+    if kind != "mcap":
+        return False
+    with storage.open("rb") as bio:
+        size = bio.seek(0, os.SEEK_END)
+        bio.seek(max(0, size - len(_MCAP_MAGIC)))
+        return bio.read() != _MCAP_MAGIC
+
+
+def reindex(path: Path) -> Reindexed:
+    """Make a recording whose writer did not finish (killed, crashed, cut short) readable.
+
+    An MCAP file keeps every chunk written in full with its message index; an unfinished
+    record at its end is cut off, and the file gets the summary and footer its writer did
+    not write. An sqlite3 file keeps every committed transaction (opening it rolls back the
+    one in progress). Then metadata.yaml is written from the storage (custom data of an
+    earlier metadata.yaml kept), as `ros2 bag reindex` does.
+
+    Raises
+    ------
+    BagError
+        Not a bag directory, no single storage file, a storage file that is not one, or a
+        recording that is complete already.
+    """
+    if not path.is_dir():
+        raise BagError(f"{path}: not a bag directory")
+    storage, kind = _storage_file(path)
+    if not unfinished(path):
+        raise BagError(f"{path}: the recording is complete (metadata.yaml, storage closed)")
+    custom = _custom_data(path / "metadata.yaml")
+    dropped = 0
+    try:
+        if kind == "mcap":
+            dropped = _repair_mcap(storage)
+        else:
+            _roll_back_sqlite(storage)
+        reader: storage_mcap.McapReader | Sqlite3Reader = (
+            storage_mcap.McapReader(storage) if kind == "mcap" else Sqlite3Reader(storage)
+        )
+        reader.open()
+        try:
+            connections = list(reader.connections)
+            meta = reader.metadata
+        finally:
+            reader.close()
+    except (ReaderError, OSError, sqlite3.Error, EOFError, zstd.ZstdError) as error:
+        raise BagError(f"{path}: cannot recover {storage.name} ({error})") from None
+    count = sum(c.msgcount for c in connections)
+    start = meta.start_time if count else 0
+    duration = max(0, meta.end_time - 1 - meta.start_time) if count else 0
+    info = {
+        "version": 9,
+        "storage_identifier": kind,
+        "relative_file_paths": [storage.name],
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": count,
+        "topics_with_message_count": [
+            {
+                "topic_metadata": {
+                    "name": c.topic,
+                    "type": c.msgtype,
+                    "serialization_format": "cdr",
+                    "offered_qos_profiles": dump_qos_v9(_offered_qos(c)),
+                    "type_description_hash": c.digest or _type_hash(c.msgtype),
+                },
+                "message_count": c.msgcount,
+            }
+            for c in connections
+        ],
+        "compression_format": "",
+        "compression_mode": "",
+        "files": [
+            {
+                "path": storage.name,
+                "starting_time": {"nanoseconds_since_epoch": start},
+                "duration": {"nanoseconds": duration},
+                "message_count": count,
+            }
+        ],
+        "custom_data": custom or None,
+        "ros_distro": "rosbags",
+    }
+    text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
+    target = path / "metadata.yaml"
+    staging = target.with_name(".metadata.yaml.reindex")
+    try:
+        staging.write_text(text)
+        os.replace(staging, target)
+    except OSError as error:
+        staging.unlink(missing_ok=True)
+        raise BagError(f"{path}: cannot write metadata.yaml ({error.strerror or error})") from None
+    return Reindexed(kind, count, len(connections), dropped)
+
+
+def _offered_qos(connection: Connection) -> list[Qos]:
+    ext = connection.ext
+    return list(ext.offered_qos_profiles) if isinstance(ext, ConnectionExtRosbag2) else []
+
+
+def _custom_data(metadata: Path) -> dict[str, str]:
+    try:
+        info = yaml.safe_load(metadata.read_text()).get("rosbag2_bagfile_information", {})
+        data = info.get("custom_data") or {}
+    except (OSError, yaml.YAMLError, AttributeError):
+        return {}
+    return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+
+
+def _type_hash(msgtype: str) -> str:
+    store = typestore()
+    return store.hash_rihs01(msgtype) if msgtype in store.fielddefs else ""
+
+
+def _roll_back_sqlite(db: Path) -> None:
+    """Open the database as a writer would: sqlite rolls back the transaction a crash left
+    in its journal (rosbags reads databases as immutable, journal unseen)."""
+    connection = sqlite3.connect(db)
+    try:
+        connection.execute("SELECT count(*) FROM messages").fetchone()
+    finally:
+        connection.close()
+
+
+@dataclass
+class _ScannedChunk:
+    """A chunk record of an unfinished MCAP file and the message index records after it."""
+
+    start: int
+    length: int
+    head: bytes  # start and end time, uncompressed size, CRC: the first 28 bytes of the record
+    compression: str
+    compressed_size: int
+    counts: dict[int, int]  # messages per channel
+    index_offsets: dict[int, int] = field(default_factory=dict)
+    index_length: int = 0
+
+    @property
+    def complete(self) -> bool:
+        return self.counts.keys() <= self.index_offsets.keys()
+
+    @property
+    def end(self) -> int:
+        return self.start + self.length + self.index_length
+
+
+def _inner_records(data: bytes) -> Iterator[tuple[int, bytes]]:
+    """(opcode, the whole record) of the records in a decompressed chunk."""
+    at = 0
+    while at + 9 <= len(data):
+        (length,) = struct.unpack_from("<Q", data, at + 1)
+        end = at + 9 + length
+        if end > len(data):
+            raise ReaderError("a record inside a chunk runs past its end")
+        yield data[at], data[at:end]
+        at = end
+
+
+def _repair_mcap(file: Path) -> int:
+    """Cut an unfinished MCAP file after its last chunk written in full with its message
+    index, and write the summary and footer; returns the bytes cut off."""
+    schemas: dict[int, bytes] = {}
+    channels: dict[int, bytes] = {}
+    chunks: list[_ScannedChunk] = []
+    with file.open("r+b") as bio:
+        size = bio.seek(0, os.SEEK_END)
+        bio.seek(0)
+        if bio.read(8) != _MCAP_MAGIC or bio.read(1) != b"\x01":
+            raise ReaderError("not an MCAP file")
+        (length,) = struct.unpack("<Q", storage_mcap.read_exact(bio, 8))
+        good_end = at = 17 + length
+        while at + 9 <= size:
+            bio.seek(at)
+            op, length = struct.unpack("<BQ", bio.read(9))
+            end = at + 9 + length
+            if op in _AFTER_DATA or end > size or (op == _CHUNK_OP and not _done(chunks)):
+                break
+            record = bio.read(length)
+            if op == _CHUNK_OP:
+                chunks.append(_scan_chunk(at, record, schemas, channels))
+            elif op == _MESSAGE_INDEX_OP and chunks:
+                chunks[-1].index_offsets[struct.unpack_from("<H", record)[0]] = at
+                chunks[-1].index_length += 9 + length
+            elif op in (_SCHEMA_OP, _CHANNEL_OP):
+                table = schemas if op == _SCHEMA_OP else channels
+                table[struct.unpack_from("<H", record)[0]] = _record(op, record)
+            elif op == _MESSAGE_OP:
+                raise ReaderError("messages outside chunks: not a recording rosbags wrote")
+            at = end
+            if _done(chunks):
+                good_end = at
+        if not _done(chunks):
+            chunks.pop()  # the crash came between a chunk and its message index
+        bio.truncate(good_end)
+        bio.seek(good_end)
+        _write_mcap_summary(bio, schemas, channels, chunks)
+    return int(size - good_end)
+
+
+def _done(chunks: list[_ScannedChunk]) -> bool:
+    return not chunks or chunks[-1].complete
+
+
+def _scan_chunk(
+    at: int, record: bytes, schemas: dict[int, bytes], channels: dict[int, bytes]
+) -> _ScannedChunk:
+    """A chunk record's facts, its schema and channel records added to the tables."""
+    uncompressed, crc = struct.unpack_from("<QI", record, 16)
+    (name_length,) = struct.unpack_from("<I", record, 28)
+    compression = record[32 : 32 + name_length].decode()
+    (compressed_size,) = struct.unpack_from("<Q", record, 32 + name_length)
+    payload = record[40 + name_length : 40 + name_length + compressed_size]
+    counts: dict[int, int] = defaultdict(int)
+    raw = storage_mcap.decompress(payload, compression, uncompressed, crc)
+    for op, inner in _inner_records(raw):
+        (key,) = struct.unpack_from("<H", inner, 9)
+        if op == _SCHEMA_OP:
+            schemas[key] = inner
+        elif op == _CHANNEL_OP:
+            channels[key] = inner
+        elif op == _MESSAGE_OP:
+            counts[key] += 1
+    return _ScannedChunk(at, 9 + len(record), record[:28], compression, compressed_size, counts)
+
+
+def _record(op: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", op, len(body)) + body
+
+
+def _write_mcap_summary(
+    bio: Any,
+    schemas: dict[int, bytes],
+    channels: dict[int, bytes],
+    chunks: list[_ScannedChunk],
+) -> None:
+    """The data end, summary and footer of an MCAP file whose data section ends here."""
+    bio.write(_record(_DATA_END_OP, struct.pack("<I", 0)))
+    summary_start = bio.tell()
+    groups: list[tuple[int, int, int]] = []  # (opcode, start, length) of each summary group
+
+    def group(op: int, records: Iterator[bytes] | list[bytes]) -> None:
+        start = bio.tell()
+        for record in records:
+            bio.write(record)
+        if bio.tell() > start:
+            groups.append((op, start, bio.tell() - start))
+
+    group(_SCHEMA_OP, [schemas[k] for k in sorted(schemas)])
+    group(_CHANNEL_OP, [channels[k] for k in sorted(channels)])
+    group(
+        _CHUNK_INDEX_OP,
+        [
+            _record(
+                _CHUNK_INDEX_OP,
+                c.head[:16]
+                + struct.pack("<QQI", c.start, c.length, 10 * len(c.index_offsets))
+                + b"".join(struct.pack("<HQ", k, v) for k, v in sorted(c.index_offsets.items()))
+                + struct.pack("<QI", c.index_length, len(c.compression))
+                + c.compression.encode()
+                + struct.pack("<Q", c.compressed_size)
+                + c.head[16:24],
+            )
+            for c in chunks
+        ],
+    )
+    counts: dict[int, int] = defaultdict(int)
+    for c in chunks:
+        for cid, n in c.counts.items():
+            counts[cid] += n
+    times = [struct.unpack_from("<QQ", c.head) for c in chunks if c.counts]
+    first = min((t[0] for t in times), default=0)
+    last = max((t[1] for t in times), default=0)
+    per_channel = b"".join(struct.pack("<HQ", k, counts[k]) for k in sorted(counts))
+    statistics = struct.pack(
+        "<QHIIIIQQI",
+        sum(counts.values()),
+        len(schemas),
+        len(channels),
+        0,
+        0,
+        len(chunks),
+        first,
+        last,
+        len(per_channel),
+    )
+    group(_STATISTICS_OP, [_record(_STATISTICS_OP, statistics + per_channel)])
+    offsets_start = bio.tell()
+    for op, start, length in groups:
+        bio.write(_record(_SUMMARY_OFFSET_OP, struct.pack("<BQQ", op, start, length)))
+    bio.write(_record(_FOOTER_OP, struct.pack("<QQI", summary_start, offsets_start, 0)))
+    bio.write(_MCAP_MAGIC)

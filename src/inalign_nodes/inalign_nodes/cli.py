@@ -1,4 +1,5 @@
-"""The `inalign` command: one entry point for replay, allan, calibrate, simulate and report.
+"""The `inalign` command: one entry point for replay, allan, calibrate, simulate, report and
+reindex.
 
 Errors the user can act on end in one line and exit status 1, the output file or directory
 never left half-written (:func:`output_path`); a file system that refuses the output (read
@@ -117,7 +118,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from inalign_nodes import allan_cmd, calibrate_cmd, replay, report_cmd, simulate_cmd
+    from inalign_nodes import (
+        allan_cmd,
+        calibrate_cmd,
+        reindex_cmd,
+        replay,
+        report_cmd,
+        simulate_cmd,
+    )
 
     parser = _Parser(
         prog="inalign",
@@ -126,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(
         dest="command", required=True, metavar="COMMAND", parser_class=_Parser
     )
-    for module in (replay, allan_cmd, calibrate_cmd, simulate_cmd, report_cmd):
+    for module in (replay, allan_cmd, calibrate_cmd, simulate_cmd, report_cmd, reindex_cmd):
         module.add_parser(sub)
     return parser
 

@@ -5,6 +5,10 @@ publisher of it appears, with the reliability and durability its publishers offe
 topics stay latched in the bag), and writes every message as received, the serialised bytes
 unchanged, stamped with the receive time of the node's clock (simulated under
 ``use_sim_time``), as `ros2 bag record` does.
+
+What it has written goes into the file for good every :data:`FLUSH_PERIOD_S` (an MCAP chunk
+closed and indexed, an sqlite3 transaction committed): should the recorder be killed, `inalign
+reindex` recovers all but the last second.
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ DEFAULT_TOPICS = [
     "/diagnostics",
 ]
 DISCOVERY_PERIOD_S = 0.2
+FLUSH_PERIOD_S = 1.0
 PARAMETERS = (
     ("topics", DEFAULT_TOPICS, "topics to record (absolute names)"),
     ("output", "inalign_recording", "bag directory to create"),
@@ -44,7 +49,7 @@ PARAMETERS = (
 STARTUP_ERRORS: tuple[type[BaseException], ...] = (BagError, *CONFIG_ERRORS)
 DESCRIPTION = (
     "Records the listed topics into a rosbag2 (mcap or sqlite3), each message as received, "
-    "stamped with its receive time; closed on SIGINT or SIGTERM."
+    "stamped with its receive time; written for good every second; closed on SIGINT or SIGTERM."
 )
 
 
@@ -74,6 +79,7 @@ class RecorderNode(Node):
         self._closed = False
         self._unknown: set[str] = set()
         self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+        self.create_timer(FLUSH_PERIOD_S, self.writer.flush)
         self.get_logger().info(f"recording {', '.join(self.topics)} into {output}")
 
     def _discover(self) -> None:

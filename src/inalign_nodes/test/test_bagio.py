@@ -337,3 +337,100 @@ def test_a_bag_without_message_definitions_is_read_with_the_jazzy_types(tmp_path
         blocks = list(reader.blocks())
     np.testing.assert_array_equal(np.concatenate([b.stamps for b in blocks]), truth["stamps"])
     np.testing.assert_array_equal(np.concatenate([b.gyro_rad_s for b in blocks]), truth["gyro"])
+
+
+# A writer killed (SIGKILL) after `flushed` messages and a flush, with `after` more written
+# since: an MCAP chunk still in memory, an sqlite3 transaction large enough to have reached
+# the file (and its journal) before its commit.
+_KILLED_WRITER = """
+import os, signal, sys
+from pathlib import Path
+import numpy as np
+from inalign_nodes import cdr
+from inalign_nodes.bagio import IMU_TYPE, BagWriter
+path, storage, flushed, after = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+n = flushed + after
+stamps = 1000.0 + np.arange(n) / 100.0
+rows = np.zeros((n, 37))
+rows[:, 4] = -1.0
+rows[:, 13] = np.arange(n)
+rows[:, 27] = 9.8
+block = cdr.encode(cdr.layout(IMU_TYPE, "imu_link"), stamps, rows)
+writer = BagWriter(path, storage=storage)
+writer.add_topic("/imu/data_raw", IMU_TYPE)
+for i in range(n):
+    writer.write_raw("/imu/data_raw", stamps[i], block[i].tobytes())
+    if i % 100 == 99 or i == flushed - 1:
+        if i < flushed:
+            writer.flush()
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def _killed_recording(path: Path, storage: str, flushed: int, after: int) -> None:
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", _KILLED_WRITER, str(path), storage, str(flushed), str(after)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == -9, done.stderr
+
+
+def _recovered(path: Path) -> np.ndarray:
+    with ImuBagReader(path, mag_topic=None) as reader:
+        blocks = list(reader.blocks())
+    gyro_x = np.concatenate([b.gyro_rad_s[:, 0] for b in blocks])
+    stamps = np.concatenate([b.stamps for b in blocks])
+    np.testing.assert_allclose(stamps, 1000.0 + gyro_x / 100.0, atol=1e-6)
+    return gyro_x
+
+
+@pytest.mark.parametrize(("storage", "after"), [("mcap", 700), ("sqlite3", 30000)])
+def test_a_killed_writer_s_recording_is_recovered_up_to_its_last_flush(
+    tmp_path: Path, storage: str, after: int
+) -> None:
+    bag = tmp_path / "bag"
+    _killed_recording(bag, storage, flushed=1234, after=after)
+    assert not (bag / "metadata.yaml").exists()
+    with pytest.raises(BagError, match=f"inalign reindex {bag}"):
+        ImuBagReader(bag)
+    result = bagio.reindex(bag)
+    assert (result.storage, result.messages, result.topics) == (storage, 1234, 1)
+    np.testing.assert_array_equal(_recovered(bag), np.arange(1234))
+    with pytest.raises(BagError, match="complete"):
+        bagio.reindex(bag)
+
+
+def test_a_recording_cut_short_keeps_its_whole_chunks_and_its_custom_data(tmp_path: Path) -> None:
+    bag = tmp_path / "bag"
+    _killed_recording(bag, "mcap", flushed=3000, after=0)
+    bagio.reindex(bag)
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())
+    metadata["rosbag2_bagfile_information"]["custom_data"] = {"inalign.truth": "{}"}
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(metadata))
+    storage = next(bag.glob("*.mcap"))
+    whole = storage.read_bytes()
+    storage.write_bytes(whole[: len(whole) * 2 // 3])  # a copy cut short, mid-chunk
+    result = bagio.reindex(bag)
+    assert 0 < result.dropped_bytes < len(whole) // 3
+    recovered = _recovered(bag)
+    assert 1000 < recovered.size < 3000 and recovered.size % 100 == 0  # whole chunks
+    np.testing.assert_array_equal(recovered, np.arange(recovered.size))
+    with ImuBagReader(bag, mag_topic=None) as reader:
+        assert reader.custom_data() == {"inalign.truth": "{}"}
+
+
+def test_reindex_refuses_what_is_no_recording(tmp_path: Path) -> None:
+    with pytest.raises(BagError, match="not a bag directory"):
+        bagio.reindex(tmp_path / "nothing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BagError, match=r"expected one \.mcap or \.db3 storage file, found none"):
+        bagio.reindex(tmp_path / "empty")
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "junk.mcap").write_bytes(b"not an mcap file at all")
+    with pytest.raises(BagError, match=r"cannot recover junk\.mcap"):
+        bagio.reindex(tmp_path / "junk")
