@@ -683,6 +683,43 @@ class StreamParser:
         self._skip()
         return held.start + 1
 
+    def _out_of_step(
+        self, i: int, end: int, ticks: int, frame: Frame, out: list[Frame]
+    ) -> int | None:
+        """A record that does not fit the stream before it, or comes while one is held: where
+        the parse goes on, or None when it is to be accepted (the held one it confirms, and
+        what came after that, are in ``out`` then)."""
+        held = self._held
+        counters = self.counters
+        if held is None:
+            self._held = _Held(
+                i,
+                end,
+                ticks,
+                frame,
+                [],
+                ParserCounters(**vars(counters)),
+                self._skipping,
+                self._in_step,
+            )
+            self._skipping = False
+            self._in_step = True
+            return end
+        if self._confirms(ticks, held.ticks):
+            self._held = None
+            out.append(held.frame)
+            out += held.after
+            counters.frames += 1 + len(held.after)
+            return None
+        last = self._last_ticks
+        if last is not None and self._confirms(ticks, last):
+            # This one goes on from the stream before: the held one was false.
+            return self._drop_held(held)
+        # This one, or both: the held one waits for a record that fits.
+        counters.false_records += 1
+        self._skip()
+        return i + 1
+
     def feed(self, data: bytes | bytearray, host_time: float = 0.0) -> list[Frame]:
         """Add bytes and return the replies they complete, in stream order.
 
@@ -695,6 +732,8 @@ class StreamParser:
         buf += data
         lengths = self._lengths
         record = self._record
+        period = self._period
+        tolerance = period * STREAM_TOLERANCE
         counters = self.counters
         out: list[Frame] = []
         n = len(buf)
@@ -720,38 +759,17 @@ class StreamParser:
                 continue
             frame = Frame(bytes(buf[i:end]), host_time)
             if buf[i] == record:
-                ticks = _ticks_at(buf, end)
-                if held is not None:
-                    if not self._confirms(ticks, held.ticks):
-                        last = self._last_ticks
-                        if last is not None and self._confirms(ticks, last):
-                            # This one goes on from the stream before: the held one was false.
-                            i = self._drop_held(held)
-                        else:
-                            # This one, or both: the held one waits for a record that fits.
-                            counters.false_records += 1
-                            self._skip()
-                            i += 1
+                ticks = buf[end - 6] << 24 | buf[end - 5] << 16 | buf[end - 4] << 8 | buf[end - 3]
+                last = self._last_ticks
+                if (
+                    held is not None
+                    or last is None
+                    or abs((ticks - last) % TIMER_MODULUS - period) > tolerance
+                ):
+                    going_on = self._out_of_step(i, end, ticks, frame, out)
+                    if going_on is not None:
+                        i = going_on
                         continue
-                    self._held = None
-                    out.append(held.frame)
-                    out += held.after
-                    counters.frames += 1 + len(held.after)
-                elif self._last_ticks is None or not self._fits(ticks, self._last_ticks):
-                    self._held = _Held(
-                        i,
-                        end,
-                        ticks,
-                        frame,
-                        [],
-                        ParserCounters(**vars(counters)),
-                        self._skipping,
-                        self._in_step,
-                    )
-                    self._skipping = False
-                    self._in_step = True
-                    i = end
-                    continue
                 self._last_ticks = ticks
             elif held is not None:
                 held.after.append(frame)
@@ -773,8 +791,3 @@ class StreamParser:
             self._held.start -= keep
             self._held.end -= keep
         return out
-
-
-def _ticks_at(buf: bytearray, end: int) -> int:
-    """The 32-bit timer of the record ending at ``end`` (the 4 bytes before its checksum)."""
-    return buf[end - 6] << 24 | buf[end - 5] << 16 | buf[end - 4] << 8 | buf[end - 3]
