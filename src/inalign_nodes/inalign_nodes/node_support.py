@@ -290,11 +290,12 @@ class MissedMessages:
     one means messages lost on the way. A number at or below the previous one, or one past
     it after a new publisher matched (:meth:`matched`), starts a new publisher (a restarted
     driver): the messages it published before this subscription matched it never arrive,
-    and no middleware event reports them. Those published after this subscription was
-    created count as lost: how many, the first message's source time tells, at the
-    publisher's rate as its next message shows (all of them for a publisher that appeared
-    later than the subscription). One publisher at a time is assumed: rclpy's message info
-    does not say which publisher sent a message.
+    and no middleware event reports them; it appeared after this subscription did, so all
+    of them count. The first publisher seen may be older than the subscription: of its
+    earlier messages, those published since the subscription was created count, as many as
+    fit between then and its first message at the rate its next message shows. One
+    publisher at a time is assumed: rclpy's message info does not say which publisher sent
+    a message.
     """
 
     def __init__(self, events: QosEvents) -> None:
@@ -316,26 +317,27 @@ class MissedMessages:
         seq = info.get("publication_sequence_number")
         if not seq:  # a middleware that does not number its messages
             return
-        source_ns = info["source_timestamp"]
         lost = 0
-        first, self._first = self._first, None
-        if first is not None and seq > first[0]:
-            lost += self._before(first, seq, source_ns)
+        if self._first is not None:
+            lost += self._since_created(self._first, seq, info["source_timestamp"])
+            self._first = None
         last, self._last = self._last, seq
         new, self._new_publisher = self._new_publisher, False
-        if last is None or seq <= last or (new and seq != last + 1):
+        if last is None:
             if seq > 1:
-                self._first = (seq, source_ns)
+                self._first = (seq, info["source_timestamp"])
+        elif seq <= last or (new and seq != last + 1):
+            lost += seq - 1
         else:
             lost += seq - last - 1
         if lost:
             self._events.lost += lost
 
-    def _before(self, first: tuple[int, int], seq: int, source_ns: int) -> int:
-        """Of the messages a publisher sent before its first one here (``first``: sequence
-        number, source time), those sent since this subscription was created."""
+    def _since_created(self, first: tuple[int, int], seq: int, source_ns: int) -> int:
+        """Of the messages the first publisher sent before its first one here (``first``:
+        sequence number, source time), those sent since this subscription was created."""
         first_seq, first_ns = first
-        if source_ns <= first_ns:
+        if seq <= first_seq or source_ns <= first_ns:
             return 0
         period_ns = (source_ns - first_ns) / (seq - first_seq)
         published_since = int((first_ns - self._since_ns) / period_ns)

@@ -225,12 +225,9 @@ time.sleep(1.0)
 """
 
 
-# The events executor serves the new publisher's matched event before its first message; the
-# SingleThreadedExecutor may not, and tells a new publisher by its sequence numbers starting
-# over (a driver that ran longer than the new one did before it matched).
-@pytest.mark.parametrize(("executor_kind", "before"), [("events", 40), ("single", 300)])
+@pytest.mark.parametrize("executor_kind", ["events", "single"])
 def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost(
-    executor_kind: str, before: int, monkeypatch: pytest.MonkeyPatch
+    executor_kind: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A driver restarted while the filters run: its first messages go out before the
     filters' subscriptions have matched it, and no middleware event reports them."""
@@ -246,6 +243,7 @@ def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost
     from inalign_nodes.node_support import QosEvents, SensorSubscriptions, make_executor
 
     monkeypatch.setenv("INALIGN_EXECUTOR", executor_kind)
+    before = 300  # the first driver ran longer than the restarted one did before it matched
     context = Context()
     rclpy.init(context=context)
     listener = rclpy.create_node("filter", context=context)
@@ -294,3 +292,33 @@ def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost
         executor.shutdown()
         listener.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def _info(seq: int, source_ns: int) -> dict[str, int]:
+    return {"publication_sequence_number": seq, "source_timestamp": source_ns}
+
+
+def test_sequence_numbers_count_what_a_subscription_missed() -> None:
+    from types import SimpleNamespace
+
+    from inalign_nodes.node_support import MissedMessages
+
+    events = SimpleNamespace(lost=0)
+    missed = MissedMessages(events)  # type: ignore[arg-type]
+    created, ms = missed._since_ns, 1_000_000
+    # The first publisher was there before: 1000 messages, the last 50 of them (0.5 s at
+    # 100 Hz) after the subscription was created, are not here.
+    for k in range(1001, 1006):
+        missed.see(_info(k, created + 500 * ms + (k - 1001) * 10 * ms))
+    assert events.lost == 50
+    missed.see(_info(1009, created + 600 * ms))  # three lost on the way
+    assert events.lost == 53
+    # A restarted publisher: numbers start over, all it sent before its 7th were missed.
+    missed.see(_info(7, created + 5000 * ms))
+    assert events.lost == 59
+    # Another one, matched after the last message: its first here has a higher number.
+    missed.matched(SimpleNamespace(total_count=1))  # type: ignore[arg-type]
+    missed.see(_info(20, created + 9000 * ms))
+    assert events.lost == 78
+    missed.see(_info(21, created + 9010 * ms))  # and goes on
+    assert events.lost == 78
