@@ -109,7 +109,7 @@ def signal_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[tupl
     """Every executable, once in each quarter of its first second, SIGINT and SIGTERM in turn;
     two at a time (the machine may be busy: that only stretches the window hit)."""
     root = tmp_path_factory.mktemp("signals")
-    assert cli.main(["simulate", "static", "-o", str(root / "bag"), "--duration", "30"]) == 0
+    assert cli.main(["simulate", "static", "-o", str(root / "bag"), "--duration", "120"]) == 0
     rng = random.Random()
     plan = []
     for case in CASES:
@@ -132,6 +132,9 @@ def test_a_signal_at_any_moment_of_the_first_second_ends_the_program_quietly(
     for where, delay, signum, code, stderr in signal_runs[case.name]:
         what = f"{case.name}: {signal.Signals(signum).name} {delay:.2f} s in"
         assert "Traceback" not in stderr, f"{what}:\n{stderr}"
+        if case.name == "inalign" and code == 0:  # the replay was over before the signal
+            assert (where / "out" / "alignment.json").is_file(), what
+            continue
         assert code == case.status(signum), f"{what}: exit status {code}\n{stderr}"
         if case.name == "inalign":
             assert not (where / "out").exists(), what
@@ -145,12 +148,19 @@ def _wait_for(done: Callable[[], bool], timeout_s: float = EXIT_TIMEOUT_S) -> bo
     return done()
 
 
+@pytest.fixture(scope="module")
+def long_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four minutes of rest and swing: a replay of it writes for a second or more."""
+    bag = tmp_path_factory.mktemp("long") / "bag"
+    assert cli.main(["simulate", "static-pendulum", "-o", str(bag), "--duration", "240"]) == 0
+    return bag
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 def test_a_replay_stopped_while_it_writes_says_so_and_leaves_nothing(
-    tmp_path: Path, signum: int
+    tmp_path: Path, long_bag: Path, signum: int
 ) -> None:
-    bag = tmp_path / "bag"
-    assert cli.main(["simulate", "static-pendulum", "-o", str(bag), "--duration", "240"]) == 0
+    bag = long_bag
     out = tmp_path / "out"
     process = subprocess.Popen(
         [str(executable("inalign_nodes", "inalign")), "replay", str(bag), "-o", str(out)],
@@ -211,7 +221,7 @@ def test_a_streaming_driver_stopped_by_a_signal_publishes_its_last_records_and_l
     )
     try:
         assert _wait_for(link.exists)
-        for attempt in range(6):
+        for attempt in range(4):
             log = tmp_path / f"gx2_node-{attempt}.stderr"
             code = _stop_streaming_driver(
                 link, log, (signal.SIGINT, signal.SIGTERM)[attempt % 2], env

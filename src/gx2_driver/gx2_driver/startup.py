@@ -2,12 +2,12 @@
 
 A node's module imports rclpy, numpy and the compiled kernels before its ``main()`` can set
 up any signal handling, and Python's own answer to Ctrl-C in that time is a
-KeyboardInterrupt traceback. The installed scripts therefore call :func:`run`, which first
-notes the two signals (nothing more), then imports the program's module and runs its
-``main()``. The programs take the note over: the nodes spin until :func:`stop_event` is
-set; the ``inalign`` command turns a signal noted before it could raise (:func:`received`)
-into its usual interruption. So a signal at any moment ends a program as it does once the
-program runs.
+KeyboardInterrupt traceback. The installed scripts therefore block the two signals as their
+first statement and call :func:`run`, which installs handlers that note them (nothing more),
+lets through what came meanwhile, then imports the program's module and runs its
+``main()``. The programs take the note over: the nodes spin until :func:`stop_event` is set;
+the ``inalign`` command turns a signal noted before it could raise (:func:`received`) into
+its usual interruption. So a signal at any moment ends a program as it does once it runs.
 
 Only the interpreter's own start-up (tens of milliseconds before the script's first line)
 is beyond reach: a signal then ends the process as the system's default action does.
@@ -44,10 +44,12 @@ def _install() -> None:
 
 
 def run(module: str) -> NoReturn:
-    """Note SIGINT and SIGTERM, import ``module`` and exit with what its ``main()`` returns."""
+    """Note SIGINT and SIGTERM (blocked until now by the script), import ``module`` and exit
+    with what its ``main()`` returns."""
     global _launched
     _install()
     _launched = True
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, SIGNALS)
     main = importlib.import_module(module).main
     sys.exit(main())
 

@@ -246,15 +246,7 @@ class ImuBagReader:
 
     def custom_data(self) -> dict[str, str]:
         """The bag's metadata custom data (rosbag2 version 6 on), empty where there is none."""
-        metadata = self.path / "metadata.yaml"
-        if not metadata.is_file():
-            return {}
-        try:
-            info = yaml.safe_load(metadata.read_text()).get("rosbag2_bagfile_information", {})
-        except (OSError, yaml.YAMLError, AttributeError):
-            return {}
-        data = info.get("custom_data") or {}
-        return {str(k): str(v) for k, v in data.items()} if isinstance(data, dict) else {}
+        return _custom_data(self.path / "metadata.yaml")
 
     def truth(self) -> dict[str, Any] | None:
         """The simulator's true sensor errors (`inalign.truth`), or None."""
@@ -1012,6 +1004,7 @@ def _offered_qos(connection: Connection) -> list[Qos]:
 
 
 def _custom_data(metadata: Path) -> dict[str, str]:
+    """The custom data of a metadata.yaml, empty where there is none (or no such file)."""
     try:
         info = yaml.safe_load(metadata.read_text()).get("rosbag2_bagfile_information", {})
         data = info.get("custom_data") or {}
@@ -1051,10 +1044,6 @@ class _ScannedChunk:
     @property
     def complete(self) -> bool:
         return self.counts.keys() <= self.index_offsets.keys()
-
-    @property
-    def end(self) -> int:
-        return self.start + self.length + self.index_length
 
 
 def _inner_records(data: bytes) -> Iterator[tuple[int, bytes]]:

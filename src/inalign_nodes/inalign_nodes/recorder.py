@@ -130,7 +130,11 @@ class RecorderNode(Node):
         if self._closed:
             return
         now = self.get_clock().now().nanoseconds
-        self.writer.write_raw(topic, now * 1e-9, raw)
+        try:
+            self.writer.write_raw(topic, now * 1e-9, raw)
+        except OSError as error:  # a full chunk going to a full disk
+            path = self.writer.path
+            raise BagError(f"{path}: cannot write the recording ({error.strerror})") from None
         self.counts[topic] += 1
 
     def close(self) -> None:
