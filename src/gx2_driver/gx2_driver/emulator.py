@@ -28,7 +28,6 @@ import argparse
 import contextlib
 import math
 import os
-import signal
 import struct
 import sys
 import threading
@@ -42,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from gx2_driver import protocol as p
+from gx2_driver import startup
 from gx2_driver.frames import euler_from_m, flu_to_frd, m_from_q_enu_flu
 from inalign_core import earth
 from inalign_core.rotation import euler_to_quat, quat_to_dcm
@@ -360,6 +360,7 @@ class Gx2Emulator:
         self._unplugged_until: float | None = None
         self._unplug_done = False
         self._first_power_up = True
+        self._sink: Callable[[bytes], None] | None = None
         self._power_up()
 
     # -------------------------------------------------------------------------- lifecycle
@@ -380,6 +381,27 @@ class Gx2Emulator:
             self._thread.join(5.0)
             self._thread = None
         self._close_terminal()
+
+    def offline(self, cycles: int) -> Iterator[bytes]:
+        """What the device writes in each of ``cycles`` calculation cycles, computed at once,
+        with no terminal and no clock (offline tests of the parser and driver). The device
+        streams only what it streams from power-up (``Faults.already_streaming``); the
+        unplug fault needs a terminal and is refused here."""
+        if self._thread is not None:
+            raise EmulatorError("the emulator is running on its terminal")
+        if self.faults.unplug_at_s is not None:
+            raise EmulatorError("an unplug needs a terminal: not available offline")
+        written: list[bytes] = []
+        self._sink = written.append
+        try:
+            for _ in range(cycles):
+                period = self.divider / p.CYCLE_BASE_HZ
+                self._t_ticks += p.TICKS_PER_DIVIDER * self.divider
+                self._cycle(period)
+                yield b"".join(written)
+                written.clear()
+        finally:
+            self._sink = None
 
     def __enter__(self) -> Gx2Emulator:
         self.start()
@@ -575,6 +597,10 @@ class Gx2Emulator:
         return junk
 
     def _write(self, data: bytes) -> None:
+        if self._sink is not None:
+            self._sink(data)
+            self.stats.bytes_written += len(data)
+            return
         if self._master is None:
             return
         try:
@@ -817,6 +843,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point ``gx2_emulator``; runs until SIGINT/SIGTERM or ``--duration``."""
     args = build_parser().parse_args(argv)
+    done = startup.stop_event()
+    if done.is_set():
+        return 0
     try:
         faults = Faults(
             corrupt_every=args.corrupt_every,
@@ -844,13 +873,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EmulatorError as exc:
         print(f"gx2_emulator: {exc}", file=sys.stderr)
         return 2
-    done = threading.Event()
-
-    def on_signal(_signum: int, _frame: object) -> None:
-        done.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     print(
         f"gx2_emulator: {args.link} -> {emulator.slave_name} ({args.scenario}, "
         f"{args.rate:g} Hz, speed {args.speed:g})",

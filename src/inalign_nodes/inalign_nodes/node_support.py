@@ -10,11 +10,12 @@ subscriptions by deciding on stamps (see :class:`MagPairing`).
 from __future__ import annotations
 
 import gc
+import inspect
 import math
 import os
-import signal
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -30,10 +31,12 @@ from rclpy.event_handler import (
     PublisherEventCallbacks,
     QoSMessageLostInfo,
     QoSRequestedIncompatibleQoSInfo,
+    QoSSubscriptionMatchedInfo,
     SubscriptionEventCallbacks,
 )
 from rclpy.exceptions import ParameterException
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -44,6 +47,7 @@ from rclpy.timer import Timer
 from rclpy.utilities import try_shutdown
 from sensor_msgs.msg import Imu, MagneticField
 
+from gx2_driver import startup
 from inalign_core import navigation
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr
@@ -260,7 +264,9 @@ class MagPairing:
 
 
 class QosEvents:
-    """Event callbacks: one warning when a peer's QoS cannot connect; lost samples counted."""
+    """Event callbacks: one warning when a peer's QoS cannot connect; lost samples counted
+    (``lost``: the middleware's message-lost events, and what :class:`MissedMessages` finds
+    on the sensor streams)."""
 
     def __init__(self, node: Node) -> None:
         self.node = node
@@ -283,13 +289,97 @@ class QosEvents:
             )
         )
 
-    def subscription(self) -> SubscriptionEventCallbacks:
+    def subscription(self, missed: MissedMessages | None = None) -> SubscriptionEventCallbacks:
+        """The callbacks of a subscription; one that counts its losses from sequence numbers
+        (``missed``) takes no message-lost events, not to count them twice."""
         return SubscriptionEventCallbacks(
             incompatible_qos=lambda info: self._incompatible(
                 "a publisher offers a QoS this subscription cannot accept", info
             ),
-            message_lost=self._lost,
+            message_lost=self._lost if missed is None else None,
+            matched=None if missed is None else missed.matched,
         )
+
+
+class MissedMessages:
+    """Messages of a topic published while this subscription existed that it never got,
+    found from the publishers' sequence numbers, added to ``events.lost``.
+
+    DDS numbers each publisher's messages from 1. A number more than one past the previous
+    one means messages lost on the way. A number at or below the previous one, or one past
+    it after a new publisher matched (:meth:`matched`), starts a new publisher (a restarted
+    driver): the messages it published before this subscription matched it never arrive,
+    and no middleware event reports them; it appeared after this subscription did, so all
+    of them count. The first publisher seen may be older than the subscription: of its
+    earlier messages, those published since the subscription was created count, as many as
+    fit between then and its first message at the rate its next message shows. One
+    publisher at a time is assumed: rclpy's message info does not say which publisher sent
+    a message.
+    """
+
+    def __init__(self, events: QosEvents) -> None:
+        self._events = events
+        self._since_ns = time.time_ns()
+        self._last: int | None = None
+        self._first: tuple[int, int] | None = None
+        self._matches = 0
+        self._new_publisher = False
+
+    def matched(self, info: QoSSubscriptionMatchedInfo) -> None:
+        """The subscription's matched event: a publisher came (or went)."""
+        if info.total_count > self._matches:
+            self._matches = info.total_count
+            self._new_publisher = True
+
+    def see(self, info: Mapping[str, Any]) -> None:
+        """The message info of one message (rclpy's: sequence number, source timestamp)."""
+        seq = info.get("publication_sequence_number")
+        if not seq:  # a middleware that does not number its messages
+            return
+        lost = 0
+        if self._first is not None:
+            lost += self._since_created(self._first, seq, info["source_timestamp"])
+            self._first = None
+        last, self._last = self._last, seq
+        new, self._new_publisher = self._new_publisher, False
+        if last is None:
+            if seq > 1:
+                self._first = (seq, info["source_timestamp"])
+        elif seq <= last or (new and seq != last + 1):
+            lost += seq - 1
+        else:
+            lost += seq - last - 1
+        if lost:
+            self._events.lost += lost
+
+    def _since_created(self, first: tuple[int, int], seq: int, source_ns: int) -> int:
+        """Of the messages the first publisher sent before its first one here (``first``:
+        sequence number, source time), those sent since this subscription was created."""
+        first_seq, first_ns = first
+        if seq <= first_seq or source_ns <= first_ns:
+            return 0
+        period_ns = (source_ns - first_ns) / (seq - first_seq)
+        published_since = int((first_ns - self._since_ns) / period_ns)
+        return min(first_seq - 1, max(0, published_since))
+
+
+class WithInfo:
+    """A subscription callback taking each message with its message info.
+
+    rclpy calls a callback of two parameters with (message, info); the events executor of
+    rclpy 7.1 passes the pair as one tuple. This takes either.
+    """
+
+    __signature__ = inspect.Signature(
+        [inspect.Parameter(n, inspect.Parameter.POSITIONAL_ONLY) for n in ("message", "info")]
+    )
+
+    def __init__(self, callback: Callable[[bytes, Mapping[str, Any]], None]) -> None:
+        self._callback = callback
+
+    def __call__(self, *args: Any) -> None:
+        message, info = args if len(args) == 2 else args[0]
+        self._callback(message, info)
 
 
 def steady_timer(node: Node, callback: Callable[[], None]) -> Timer:
@@ -313,35 +403,54 @@ def fmt3(values: Sequence[float] | FloatArray, digits: int = 6) -> str:
     return "[" + ", ".join(fmt(float(v), digits) for v in values) + "]"
 
 
+class StartupError(Exception):
+    """An executable cannot start (rcl refused its arguments); the message says why."""
+
+
 CONFIG_ERRORS: tuple[type[BaseException], ...] = (
+    StartupError,
     ParameterException,
     ParameterFileError,
     ValueError,
 )
 
 
-def init_ros(argv: Sequence[str] | None) -> threading.Event:
-    """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event.
+def parameter_help(specs: Sequence[ParamSpec]) -> str:
+    """The parameter list of a node's --help, from its specs."""
+    listed = []
+    for spec in specs:
+        text = spec.description
+        if spec.choices:
+            text += f" (one of: {', '.join(spec.choices)})"
+        elif spec.low is not None and spec.high is not None:
+            text += f" (within {spec.low:g}..{spec.high:g})"
+        listed.append((spec.name, spec.default, text))
+    return startup.parameter_lines(listed)
 
-    The compiled kernels are compiled, or loaded from numba's cache, here, before any
-    subscription exists: not in the first callbacks.
+
+def init_ros(args: Sequence[str], kernels: bool = True) -> threading.Event:
+    """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event (from the
+    program's first line on: :mod:`gx2_driver.startup`).
+
+    With ``kernels``, the compiled kernels are compiled, or loaded from numba's cache, here,
+    before any subscription exists: not in the first callbacks.
 
     rclpy's own handlers shut the context down from under a running executor, whose take
     of a message then fails with a traceback; here the spin loop sees the event, returns,
     and the caller destroys the nodes and shuts down in order.
+
+    Raises
+    ------
+    StartupError
+        rcl refused to start (what it said, on one line).
     """
-    rclpy.init(
-        args=list(argv) if argv is not None else sys.argv,
-        signal_handler_options=SignalHandlerOptions.NO,
-    )
-    navigation.warm_up()
-    stop = threading.Event()
-
-    def on_signal(_signum: int, _frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stop = startup.stop_event()
+    try:
+        rclpy.init(args=list(args), signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as error:
+        raise StartupError(startup.rcl_error_text(error)) from None
+    if kernels:
+        navigation.warm_up()
     return stop
 
 
@@ -399,17 +508,27 @@ def spin(executor: Executor, stop: threading.Event) -> None:
 
 
 def run_nodes(
-    name: str, factories: Sequence[Callable[[], Node]], argv: Sequence[str] | None = None
+    name: str,
+    description: str,
+    specs: Sequence[ParamSpec],
+    factories: Sequence[Callable[[], Node]],
+    argv: Sequence[str] | None = None,
 ) -> int:
-    """`ros2 run` entry: create the nodes, spin until Ctrl-C, then shut down without a trace.
+    """`ros2 run` entry: create the nodes, spin until SIGINT or SIGTERM, then shut down
+    without a trace; ``--help`` prints the usage, ``description`` and the parameters.
 
-    A configuration the nodes refuse (wrong parameter type or value, unreadable calibration)
-    ends in one line on stderr and exit status 1.
+    A configuration the nodes refuse (wrong parameter type or value, a parameter file that
+    does not parse, an unreadable calibration) ends in one line on stderr and exit status 1.
     """
-    stop = init_ros(argv)
+    args = startup.node_arguments(name, description, parameter_help(specs), argv)
+    if isinstance(args, int):
+        return args
     nodes: list[Node] = []
     try:
         try:
+            stop = init_ros(args)
+            if stop.is_set():
+                return 0
             for factory in factories:
                 nodes.append(factory())
         except CONFIG_ERRORS as error:
@@ -457,12 +576,13 @@ class SensorSubscriptions:
         self._on_imu = on_imu
         self._mag_subscription: Subscription | None = None
         self.start_mag()
+        self._imu_missed = MissedMessages(events)
         node.create_subscription(
             Imu,
             "imu/data_raw",
-            self._imu_raw,
+            WithInfo(self._imu_raw),
             SENSOR_QOS,
-            event_callbacks=events.subscription(),
+            event_callbacks=events.subscription(self._imu_missed),
             raw=True,
         )
 
@@ -478,12 +598,13 @@ class SensorSubscriptions:
         stamps still pair as the bag reader does while the executor alternates the two.
         """
         if self._mag_subscription is None:
+            self._mag_missed = MissedMessages(self._events)
             self._mag_subscription = self._node.create_subscription(
                 MagneticField,
                 "imu/mag",
-                self._mag_raw,
+                WithInfo(self._mag_raw),
                 SENSOR_QOS,
-                event_callbacks=self._events.subscription(),
+                event_callbacks=self._events.subscription(self._mag_missed),
                 raw=True,
             )
 
@@ -494,14 +615,16 @@ class SensorSubscriptions:
             self._mag_subscription = None
             self._mag.clear()
 
-    def _imu_raw(self, raw: bytes) -> None:
+    def _imu_raw(self, raw: bytes, info: Mapping[str, Any]) -> None:
+        self._imu_missed.see(info)
         decoded = self._imu_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, Imu)
         stamp, v, frame_id = decoded
         self._on_imu(stamp, v[13:16], v[25:28], frame_id)
 
-    def _mag_raw(self, raw: bytes) -> None:
+    def _mag_raw(self, raw: bytes, info: Mapping[str, Any]) -> None:
+        self._mag_missed.see(info)
         decoded = self._mag_decoder(raw)
         if decoded is None:
             decoded = _deserialised(raw, MagneticField)

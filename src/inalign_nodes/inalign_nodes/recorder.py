@@ -5,6 +5,10 @@ publisher of it appears, with the reliability and durability its publishers offe
 topics stay latched in the bag), and writes every message as received, the serialised bytes
 unchanged, stamped with the receive time of the node's clock (simulated under
 ``use_sim_time``), as `ros2 bag record` does.
+
+What it has written goes into the file for good every :data:`FLUSH_PERIOD_S` (an MCAP chunk
+closed and indexed, an sqlite3 transaction committed): should the recorder be killed, `inalign
+reindex` recovers all but the last second.
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import try_shutdown
 
+from gx2_driver.startup import node_arguments, parameter_lines
 from inalign_nodes.bagio import BagError, BagWriter, typestore
-from inalign_nodes.node_support import init_ros, spin
+from inalign_nodes.node_support import CONFIG_ERRORS, init_ros, spin
 
 DEFAULT_TOPICS = [
     "/imu/data_raw",
@@ -35,6 +40,17 @@ DEFAULT_TOPICS = [
     "/diagnostics",
 ]
 DISCOVERY_PERIOD_S = 0.2
+FLUSH_PERIOD_S = 1.0
+PARAMETERS = (
+    ("topics", DEFAULT_TOPICS, "topics to record (absolute names)"),
+    ("output", "inalign_recording", "bag directory to create"),
+    ("storage", "mcap", "mcap or sqlite3"),
+)
+STARTUP_ERRORS: tuple[type[BaseException], ...] = (BagError, *CONFIG_ERRORS)
+DESCRIPTION = (
+    "Records the listed topics into a rosbag2 (mcap or sqlite3), each message as received, "
+    "stamped with its receive time; written for good every second; closed on SIGINT or SIGTERM."
+)
 
 
 def message_class(msgtype: str) -> Any:
@@ -48,26 +64,22 @@ class RecorderNode(Node):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__("inalign_recorder", **kwargs)
-        read_only = ParameterDescriptor(read_only=True)
-        topics = self.declare_parameter(
-            "topics",
-            DEFAULT_TOPICS,
-            ParameterDescriptor(description="topics to record (absolute names)", read_only=True),
-        ).value
-        output = str(
-            self.declare_parameter(
-                "output",
-                "inalign_recording",
-                ParameterDescriptor(description="bag directory to create", read_only=True),
+        value = {
+            name: self.declare_parameter(
+                name, default, ParameterDescriptor(description=text, read_only=True)
             ).value
-        )
-        storage = str(self.declare_parameter("storage", "mcap", read_only).value)
+            for name, default, text in PARAMETERS
+        }
+        topics = value["topics"]
+        output = str(value["output"])
+        storage = str(value["storage"])
         self.topics = [self.resolve_topic_name(str(t)) for t in topics]
         self.writer = BagWriter(Path(output), storage=storage)
         self.counts: dict[str, int] = {}
         self._closed = False
         self._unknown: set[str] = set()
         self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+        self.create_timer(FLUSH_PERIOD_S, self.writer.flush)
         self.get_logger().info(f"recording {', '.join(self.topics)} into {output}")
 
     def _discover(self) -> None:
@@ -118,7 +130,11 @@ class RecorderNode(Node):
         if self._closed:
             return
         now = self.get_clock().now().nanoseconds
-        self.writer.write_raw(topic, now * 1e-9, raw)
+        try:
+            self.writer.write_raw(topic, now * 1e-9, raw)
+        except OSError as error:  # a full chunk going to a full disk
+            path = self.writer.path
+            raise BagError(f"{path}: cannot write the recording ({error.strerror})") from None
         self.counts[topic] += 1
 
     def close(self) -> None:
@@ -132,22 +148,29 @@ class RecorderNode(Node):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`ros2 run inalign_nodes inalign_recorder --ros-args -p output:=DIR`; stops on Ctrl-C."""
-    stop = init_ros(argv)
+    """`ros2 run inalign_nodes inalign_recorder --ros-args -p output:=DIR`; stops on SIGINT or
+    SIGTERM, closing the bag."""
+    args = node_arguments("inalign_recorder", DESCRIPTION, parameter_lines(PARAMETERS), argv)
+    if isinstance(args, int):
+        return args
     node: RecorderNode | None = None
     status = 0
     try:
         try:
+            stop = init_ros(args, kernels=False)
+            if stop.is_set():
+                return 0
             node = RecorderNode()
-        except (BagError, ValueError) as error:
+        except STARTUP_ERRORS as error:
             print(f"inalign_recorder: {error}", file=sys.stderr)
             return 1
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         spin(executor, stop)
         executor.shutdown()
-    except KeyboardInterrupt:
-        pass
+    except BagError as error:  # the disk filled up, the directory went
+        print(f"inalign_recorder: {error}", file=sys.stderr)
+        status = 1
     finally:
         if node is not None:
             try:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -197,3 +198,127 @@ def test_spinning_ends_on_stop_and_on_the_contexts_shutdown(ending: str) -> None
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+# The restarted driver: a process of its own (discovery across processes takes far longer
+# than its first burst), with a short history (what a writer still holds when a reader
+# matches may reach it).
+_RESTARTED_DRIVER = """
+import sys, time, rclpy
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Imu
+first, burst, later = (int(a) for a in sys.argv[1:4])
+rclpy.init()
+node = rclpy.create_node("driver")
+qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+publisher = node.create_publisher(Imu, "imu/data_raw", qos)
+message = Imu()
+for k in range(first, first + burst + later):
+    if k == first + burst:
+        deadline = time.monotonic() + 30.0
+        while publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+    message.header.stamp.sec = k
+    publisher.publish(message)
+time.sleep(1.0)
+"""
+
+
+@pytest.mark.parametrize("executor_kind", ["events", "single"])
+def test_messages_a_restarted_publisher_sent_before_it_was_matched_count_as_lost(
+    executor_kind: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A driver restarted while the filters run: its first messages go out before the
+    filters' subscriptions have matched it, and no middleware event reports them."""
+    import subprocess
+    import sys
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Imu
+
+    from inalign_nodes.node_support import QosEvents, SensorSubscriptions, make_executor
+
+    monkeypatch.setenv("INALIGN_EXECUTOR", executor_kind)
+    before = 300  # the first driver ran longer than the restarted one did before it matched
+    context = Context()
+    rclpy.init(context=context)
+    listener = rclpy.create_node("filter", context=context)
+    events = QosEvents(listener)
+    stamps: list[float] = []
+    SensorSubscriptions(listener, lambda t, *_: stamps.append(t), MagPairing(), events)
+    executor = make_executor(context)
+    executor.add_node(listener)
+
+    def spin_until(done: Callable[[], bool]) -> None:
+        deadline = time.monotonic() + 30.0
+        while not done() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
+
+    restarted: subprocess.Popen[bytes] | None = None
+    try:
+        first = rclpy.create_node("driver", context=context)
+        publisher = first.create_publisher(
+            Imu,
+            "imu/data_raw",
+            QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+            ),
+        )
+        spin_until(lambda: publisher.get_subscription_count() > 0)
+        message = Imu()
+        for k in range(before):
+            message.header.stamp.sec = k
+            publisher.publish(message)
+        spin_until(lambda: len(stamps) == before)
+        first.destroy_node()
+        burst, later = 200, 20
+        restarted = subprocess.Popen(
+            [sys.executable, "-c", _RESTARTED_DRIVER, str(before), str(burst), str(later)]
+        )
+        published = before + burst + later
+        spin_until(lambda: len(stamps) + events.lost >= published)
+        restarted.wait(timeout=60.0)
+        assert stamps[:before] == [float(k) for k in range(before)]
+        assert events.lost >= 1, "the restarted driver's first messages all arrived"
+        assert len(stamps) + events.lost == published
+    finally:
+        if restarted is not None and restarted.poll() is None:
+            restarted.kill()
+            restarted.wait()
+        executor.shutdown()
+        listener.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def _info(seq: int, source_ns: int) -> dict[str, int]:
+    return {"publication_sequence_number": seq, "source_timestamp": source_ns}
+
+
+def test_sequence_numbers_count_what_a_subscription_missed() -> None:
+    from types import SimpleNamespace
+
+    from inalign_nodes.node_support import MissedMessages
+
+    events = SimpleNamespace(lost=0)
+    missed = MissedMessages(events)  # type: ignore[arg-type]
+    created, ms = missed._since_ns, 1_000_000
+    # The first publisher was there before: 1000 messages, the last 50 of them (0.5 s at
+    # 100 Hz) after the subscription was created, are not here.
+    for k in range(1001, 1006):
+        missed.see(_info(k, created + 500 * ms + (k - 1001) * 10 * ms))
+    assert events.lost == 50
+    missed.see(_info(1009, created + 600 * ms))  # three lost on the way
+    assert events.lost == 53
+    # A restarted publisher: numbers start over, all it sent before its 7th were missed.
+    missed.see(_info(7, created + 5000 * ms))
+    assert events.lost == 59
+    # Another one, matched after the last message: its first here has a higher number.
+    missed.matched(SimpleNamespace(total_count=1))  # type: ignore[arg-type]
+    missed.see(_info(20, created + 9000 * ms))
+    assert events.lost == 78
+    missed.see(_info(21, created + 9010 * ms))  # and goes on
+    assert events.lost == 78
