@@ -38,6 +38,16 @@ Scenarios (:data:`SCENARIOS`)
 ``stop-and-go``
     Rest, then repeated straight drives of ``drive_m`` forward, each followed by a stop
     (rest) of ``stop_s``.
+``stop-turn-go``
+    Rest, then repeated cycles of: a straight drive forward, a stop of ``stop_s``, a turn in
+    place about the vertical by ``turn_deg`` (always the same way: counter-clockwise seen from
+    above for a positive angle, i.e. to the left), another stop of ``stop_s``. The drive
+    lengths follow ``drive_pattern_m`` cyclically, by default 2, 3, 4, 3, 4, 3, 2, 3 m: with
+    quarter turns the eight legs close the path (each heading's legs sum to the opposite
+    heading's), so every 8 cycles the unit is back where it started, in its initial heading,
+    after turning a full circle twice. A leg of ``L`` metres takes ``drive_s L / drive_m``
+    seconds (the pace of the other scenarios' drives). The default, 10 minutes, is a rest of
+    ``rest_s`` = 120 s and three rounds of the pattern (160 s each), ending at rest.
 ``tumble``
     Rest, then roll, pitch and yaw advance at different constant rates (ramped in
     smoothly), about the sensor's own centre: the body directions of gravity and of the
@@ -387,7 +397,10 @@ class Scenario:
         Pendulum arm, swing amplitude (roll), secondary pitch wobble amplitude, and the time
         over which the swing (or the tumble rate) builds up.
     turn_deg, turn_s, drive_m, drive_s, stop_s : float
-        ``turns`` and ``stop-and-go``: turn angle and time, drive length and time, stop time.
+        ``turns``, ``stop-and-go`` and ``stop-turn-go``: turn angle (positive
+        counter-clockwise seen from above) and time, drive length and time, stop time.
+    drive_pattern_m : tuple of float
+        ``stop-turn-go``: the lengths of its drives, m, repeated in this order.
     hold_s, rotate_s : float
         ``six-position``: length of each hold after the first, and of each rotation.
     tumble_rates_deg_s : tuple of 3 float
@@ -420,6 +433,7 @@ class Scenario:
     drive_m: float = 2.0
     drive_s: float = 4.0
     stop_s: float = 5.0
+    drive_pattern_m: tuple[float, ...] = (2.0, 3.0, 4.0, 3.0, 4.0, 3.0, 2.0, 3.0)
     hold_s: float = 15.0
     rotate_s: float = 5.0
     tumble_rates_deg_s: tuple[float, float, float] = (25.3, 2.1, 8.9)
@@ -450,6 +464,11 @@ class Scenario:
             raise SimulationError(f"amplitude_deg must be in [0, 180), got {self.amplitude_deg}")
         if self.duration_s * self.rate_hz < 1.0:
             raise SimulationError("duration_s * rate_hz must give at least one sample")
+        pattern = self.drive_pattern_m
+        if not pattern or not all(math.isfinite(x) and x > 0.0 for x in pattern):
+            raise SimulationError(
+                f"scenario {self.name!r}: drive_pattern_m must be lengths > 0, got {pattern}"
+            )
 
     # -- derived quantities ------------------------------------------------------------------
 
@@ -526,10 +545,20 @@ class Scenario:
         else:
             if self.rest_s > 0.0:
                 b.rest(self.rest_s)
+            leg = 0
             while b.length_s < self.duration_s:
                 if name == "turns":
                     b.turn(self.turn_deg * _DEG, self.turn_s)
                     b.drive(self.drive_m, self.drive_s)
+                elif name == "stop-turn-go":
+                    length_m = self.drive_pattern_m[leg % len(self.drive_pattern_m)]
+                    leg += 1
+                    # The pace of a drive_m drive in drive_s: longer legs take longer, so
+                    # no leg is driven harder than the others.
+                    b.drive(length_m, self.drive_s * length_m / self.drive_m)
+                    b.rest(self.stop_s)
+                    b.turn(self.turn_deg * _DEG, self.turn_s)
+                    b.rest(self.stop_s)
                 else:  # stop-and-go
                     b.drive(self.drive_m, self.drive_s)
                     b.rest(self.stop_s)
@@ -562,6 +591,7 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "static-pendulum": _factory("static-pendulum", duration_s=180.0, rest_s=120.0),
     "turns": _factory("turns", duration_s=120.0, rest_s=30.0),
     "stop-and-go": _factory("stop-and-go", duration_s=120.0, rest_s=30.0),
+    "stop-turn-go": _factory("stop-turn-go", duration_s=600.0, rest_s=120.0),
     "tumble": _factory("tumble", duration_s=190.0, rest_s=10.0),
     "six-position": _factory("six-position", duration_s=120.0, rest_s=15.0),
 }

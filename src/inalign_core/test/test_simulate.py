@@ -31,8 +31,14 @@ from inalign_core.simulate import (
 from inalign_core.types import FloatArray
 
 DEG = math.pi / 180.0
-MOVING = ["pendulum", "static-pendulum", "turns", "stop-and-go", "tumble", "six-position"]
-WITH_REST = ["static", "static-pendulum", "turns", "stop-and-go", "tumble", "six-position"]
+MOVING = [
+    *("pendulum", "static-pendulum", "turns", "stop-and-go", "stop-turn-go", "tumble"),
+    "six-position",
+]
+WITH_REST = [
+    *("static", "static-pendulum", "turns", "stop-and-go", "stop-turn-go", "tumble"),
+    "six-position",
+]
 
 
 def _unit(v: FloatArray) -> FloatArray:
@@ -255,6 +261,59 @@ def test_stop_and_go_stops_are_one_drive_length_apart() -> None:
     assert len(sim.rest_windows) >= 3
     stops = np.array([sim.truth.pos_enu_m[_rest_mask(sim.stamps, w)][0] for w in sim.rest_windows])
     np.testing.assert_allclose(np.linalg.norm(np.diff(stops, axis=0), axis=1), 2.0, rtol=1e-9)
+
+
+def test_stop_turn_go_drives_the_pattern_stops_and_turns_left() -> None:
+    sc = SCENARIOS["stop-turn-go"]()
+    sim = simulate(sc, ideal=True)
+    windows = sim.rest_windows
+    # The initial rest, then two stops per cycle: 24 cycles in the default 10 minutes.
+    assert windows[0] == (sc.t0_s, sc.t0_s + sc.rest_s)
+    assert len(windows) == 1 + 2 * 24
+    lengths = np.diff(np.array(windows[1:-1]), axis=1)[:, 0]
+    np.testing.assert_allclose(lengths, sc.stop_s, rtol=0.0, atol=1e-9)
+    assert windows[-1][1] == sim.stamps[-1]  # it ends at rest
+    first = [int(np.searchsorted(sim.stamps, w[0])) for w in windows]
+    pos = sim.truth.pos_enu_m[first]
+    yaw = np.unwrap(quat_to_euler(sim.truth.q_enu_flu)[:, 2])[first]
+    # Between consecutive rests the unit either drove forward (no turn) or turned left in
+    # place, by turns: drives of 2, 3, 4, 3, 4, 3, 2, 3 m and quarter turns.
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    turn = np.diff(yaw)
+    drives = np.resize([2.0, 3.0, 4.0, 3.0, 4.0, 3.0, 2.0, 3.0], 24)
+    np.testing.assert_allclose(step[0::2], drives, rtol=1e-12)
+    np.testing.assert_allclose(step[1::2], 0.0, atol=1e-12)
+    # A drive does not turn the unit: its yaw in the local frame changes only by the
+    # meridian convergence, -Δλ sin φ (a few 1e-7 rad over metres).
+    lon, lat = sim.truth.lon_rad[first], sim.truth.lat_rad[first]
+    convergence = -np.diff(lon)[0::2] * np.sin(lat[:-1:2])
+    np.testing.assert_allclose(turn[0::2], convergence, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(turn[1::2], 90.0 * DEG, rtol=0.0, atol=1e-12)
+    # Each drive goes along the heading it had at its start (positions are in the start's
+    # tangent frame, yaw in the local frame: they differ by the convergence, < 1e-6 rad).
+    heading = np.stack([np.cos(yaw[0:-1:2]), np.sin(yaw[0:-1:2])], axis=-1)
+    np.testing.assert_allclose(_unit(np.diff(pos, axis=0)[0::2, :2]), heading, atol=1e-5)
+    # Eight legs close the path: halfway, 2 m behind the start (2 - 4 m along the first
+    # heading, 3 - 3 m across it); back at the start every 8 cycles, and at the end, having
+    # turned 24 quarter turns.
+    np.testing.assert_allclose(pos[8, :2], -2.0 * heading[0], atol=1e-5)
+    np.testing.assert_allclose(pos[[16, 32, 48]], 0.0, atol=1e-9)
+    np.testing.assert_allclose(sim.truth.pos_enu_m[-1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(yaw[-1] - yaw[0], 24 * 90.0 * DEG, atol=1e-9)
+
+
+def test_stop_turn_go_is_cut_at_its_duration_with_exact_rests() -> None:
+    sc = make_scenario("stop-turn-go", rest_s=10.0, duration_s=52.0, turn_deg=-45.0)
+    sim = simulate(sc, ideal=True)
+    assert sim.stamps.shape == (5200,)
+    # 10 s rest, drive 2 m (4 s), stop 5, turn (4 s), stop 5, drive 3 m (6 s), stop 5, turn,
+    # stop 5, drive 4 m (8 s, cut at 52 s after 4 s of it).
+    starts = [w[0] - sc.t0_s for w in sim.rest_windows]
+    np.testing.assert_allclose(starts, [0.0, 14.0, 23.0, 34.0, 43.0], atol=1e-9)
+    yaw = np.unwrap(quat_to_euler(sim.truth.q_enu_flu)[:, 2])
+    # Two right turns (and the meridian convergence of the 6 m from the start, < 1e-6 rad).
+    np.testing.assert_allclose(yaw[-1] - yaw[0], -90.0 * DEG, rtol=0.0, atol=1e-5)
+    assert np.linalg.norm(sim.truth.vel_enu_m_s[-1]) > 0.5  # cut in the middle of a drive
 
 
 def test_magnetometer_reads_the_dipole_field_in_body_axes() -> None:
