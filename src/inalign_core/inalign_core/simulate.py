@@ -79,6 +79,16 @@ it is ``true ≈ M⁻¹ (raw - b)`` (:class:`inalign_core.imu.Calibration` form:
 ``matrix = M⁻¹``). The magnetometer reads ``raw = S @ true + h + w`` with a symmetric
 near-identity soft-iron matrix ``S`` and a hard-iron offset ``h`` in tesla.
 
+Two calibrations are reported. The *exact* one (:meth:`SensorErrors.calibration`,
+``exact_calibration`` in the truth metadata) undoes ``M``, ``b``, ``S`` and ``h`` exactly.
+The *reported* one (:meth:`SensorErrors.reported_calibration`, ``calibration`` in the truth
+metadata, what ``inalign simulate --calibration-out`` writes) is what a good but imperfect
+magnetometer calibration (``inalign calibrate mag``) leaves: applied to the raw field it gives
+``R @ true + r`` (plus the noise through it), with ``r`` the residual hard iron (T) and ``R``
+the residual soft iron (symmetric, near identity), i.e. ``soft_iron = R S⁻¹`` and
+``hard_iron = h - S R⁻¹ r``. Its gyro and accelerometer sections are the exact ones (no
+residual is modelled for them).
+
 The Earth field in ENU is ``F [cos I sin D, cos I cos D, -sin I]`` (strength ``F``,
 inclination ``I`` positive downwards, declination ``D`` positive east); by default
 ``F = 50 µT``, ``D = 0`` and ``tan I = 2 tan(lat)`` (a dipole aligned with the spin axis).
@@ -733,6 +743,12 @@ class SensorErrorModel:
     ``[min, max]`` (so a preset's stated range is a guarantee); scale factors, misalignment
     entries, hard iron and soft-iron deviations are zero-mean normal with the given sigma.
     Rate random walk (``*_rrw_*``) adds a random walk, starting at zero, to the bias.
+
+    ``mag_residual_hard_iron_sigma_t`` and ``mag_residual_soft_iron_sigma`` are the errors the
+    reported calibration leaves (see the module docstring): the residual offset per axis, T,
+    and the residual soft-iron deviation, drawn like the soft iron (``I + (A + Aᵀ)/2`` with
+    ``A`` normal of that σ: σ on the diagonal, σ/√2 off it). They change no reading, only
+    :meth:`SensorErrors.reported_calibration`.
     """
 
     name: str
@@ -756,6 +772,8 @@ class SensorErrorModel:
     mag_soft_iron_sigma: float = 0.0
     mag_noise_t: float = 0.0
     mag_quantization_t: float = 0.0
+    mag_residual_hard_iron_sigma_t: float = 0.0
+    mag_residual_soft_iron_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("gyro_bias_range_rad_s", "accel_bias_range_m_s2"):
@@ -827,7 +845,8 @@ class SensorErrorModel:
         0.12 m/s/√h, instability 0.5 mg over 100 s (at the time of writing). Added here:
         scale factor 0.2 % and misalignment 1 mrad (σ), quantisation of a 16-bit converter
         over ±300 deg/s, ±5 g and ±1.2 G; magnetometer hard iron 2 µT, soft iron 2 % (σ),
-        noise 0.1 µT per sample.
+        noise 0.1 µT per sample; what its calibration leaves: residual hard iron 0.3 µT and
+        soft iron 0.5 % (σ).
         """
         return cls.from_noise_model(
             "gx2",
@@ -842,6 +861,8 @@ class SensorErrorModel:
             mag_soft_iron_sigma=0.02,
             mag_noise_t=0.1e-6,
             mag_quantization_t=2.4e-4 / 65536.0,
+            mag_residual_hard_iron_sigma_t=0.3e-6,
+            mag_residual_soft_iron_sigma=0.005,
         )
 
     @classmethod
@@ -851,7 +872,7 @@ class SensorErrorModel:
         Gyro turn-on bias 0.5-1.5 deg/h, ARW 0.05 deg/√h; accelerometer turn-on bias
         50-150 µg (tighter than the noise model's 1 mg prior), VRW 0.03 m/s/√h; scale
         factor and misalignment 100 ppm and 0.1 mrad (σ); magnetometer hard iron 0.5 µT,
-        soft iron 0.5 %, noise 0.05 µT.
+        soft iron 0.5 %, noise 0.05 µT; calibration residuals 0.1 µT and 0.1 %.
         """
         micro_g = 1e-6 * STANDARD_GRAVITY_M_S2
         return cls.from_noise_model(
@@ -867,10 +888,16 @@ class SensorErrorModel:
             mag_hard_iron_sigma_t=0.5e-6,
             mag_soft_iron_sigma=0.005,
             mag_noise_t=0.05e-6,
+            mag_residual_hard_iron_sigma_t=0.1e-6,
+            mag_residual_soft_iron_sigma=0.001,
         )
 
     def draw(self, rng: np.random.Generator) -> SensorErrors:
-        """One realisation of the turn-on errors (and the Gauss-Markov starting values)."""
+        """One realisation of the turn-on errors (and the Gauss-Markov starting values).
+
+        The same number of values is drawn whatever the sigmas, so each error depends on the
+        seed and its own sigma only, not on the other fields of the model.
+        """
 
         def bias(lo_hi: tuple[float, float]) -> FloatArray:
             lo, hi = lo_hi
@@ -883,7 +910,7 @@ class SensorErrorModel:
             return np.asarray(m, dtype=np.float64)
 
         soft = self.mag_soft_iron_sigma * rng.standard_normal((3, 3))
-        return SensorErrors(
+        errors = SensorErrors(
             model=self.name,
             gyro_bias_rad_s=bias(self.gyro_bias_range_rad_s),
             gyro_scale=self.gyro_scale_sigma * rng.standard_normal(3),
@@ -907,6 +934,15 @@ class SensorErrorModel:
             mag_soft_iron=np.eye(3) + 0.5 * (soft + soft.T),
             mag_noise_t=self.mag_noise_t,
             mag_quantization_t=self.mag_quantization_t,
+        )
+        # Drawn after all the others, so that those (and every record made before these
+        # fields existed) stay the same for a seed.
+        residual_hard_iron = self.mag_residual_hard_iron_sigma_t * rng.standard_normal(3)
+        residual_soft = self.mag_residual_soft_iron_sigma * rng.standard_normal((3, 3))
+        return dataclasses.replace(
+            errors,
+            mag_residual_hard_iron_t=residual_hard_iron,
+            mag_residual_soft_iron=np.eye(3) + 0.5 * (residual_soft + residual_soft.T),
         )
 
 
@@ -965,6 +1001,11 @@ class SensorErrors:
         Soft-iron distortion ``S`` (symmetric, near identity): raw = S true + hard iron.
     mag_noise_t : float
         Magnetometer white noise per sample, T.
+    mag_residual_hard_iron_t : ndarray, shape (3,)
+        Residual hard iron ``r`` left by the reported calibration, T: its output is
+        ``R true + r`` (body axes, after the correction).
+    mag_residual_soft_iron : ndarray, shape (3, 3)
+        Residual soft iron ``R`` left by the reported calibration (symmetric, near identity).
     """
 
     model: str = "ideal"
@@ -990,6 +1031,8 @@ class SensorErrors:
     mag_soft_iron: FloatArray = field(default_factory=_eye3)
     mag_noise_t: float = 0.0
     mag_quantization_t: float = 0.0
+    mag_residual_hard_iron_t: FloatArray = field(default_factory=_zeros3)
+    mag_residual_soft_iron: FloatArray = field(default_factory=_eye3)
 
     @property
     def gyro_matrix(self) -> FloatArray:
@@ -1002,10 +1045,12 @@ class SensorErrors:
         return np.asarray(np.eye(3) + np.diag(self.accel_scale) + self.accel_misalignment)
 
     def calibration(self) -> Calibration:
-        """The calibration that removes the deterministic errors exactly.
+        """The exact calibration: it removes the deterministic errors exactly.
 
         ``Calibration.apply_*(raw)`` then returns the true signal plus the noise and the
-        Gauss-Markov / random-walk part of the bias (through ``M⁻¹``).
+        Gauss-Markov / random-walk part of the bias (through ``M⁻¹``). It is
+        ``exact_calibration`` in :meth:`to_dict`. A user's calibration is never this good:
+        see :meth:`reported_calibration`.
         """
         return Calibration(
             gyro_bias_rad_s=self.gyro_bias_rad_s.copy(),
@@ -1016,25 +1061,49 @@ class SensorErrors:
             mag_soft_iron=_inv(self.mag_soft_iron),
         )
 
+    def reported_calibration(self) -> Calibration:
+        """The calibration the simulation reports: the exact one with the magnetometer residuals.
+
+        What a good but imperfect magnetometer calibration leaves: ``apply_mag(raw)`` returns
+        ``R @ true + r`` plus the noise through the correction (``R`` =
+        ``mag_residual_soft_iron``, ``r`` = ``mag_residual_hard_iron_t``), so its
+        ``mag_soft_iron`` is ``R S⁻¹`` and its ``mag_hard_iron_t`` is ``h - S R⁻¹ r``. The
+        gyro and accelerometer sections are those of :meth:`calibration` (no residual is
+        modelled there). It is ``calibration`` in :meth:`to_dict` and the file
+        ``inalign simulate --calibration-out`` writes; without residuals (the ``ideal``
+        preset) it equals :meth:`calibration`.
+        """
+        exact = self.calibration()
+        r_soft = self.mag_residual_soft_iron
+        # R S⁻¹ (raw - h') = R true + r for raw = S true + h  <=>  h' = h - S R⁻¹ r
+        offset = self.mag_soft_iron @ np.linalg.solve(r_soft, self.mag_residual_hard_iron_t)
+        return dataclasses.replace(
+            exact,
+            mag_hard_iron_t=self.mag_hard_iron_t - offset,
+            mag_soft_iron=r_soft @ exact.mag_soft_iron,
+        )
+
     def to_dict(self) -> JsonDict:
         """JSON-serialisable form (lists and floats only), e.g. for ``inalign.truth``.
 
-        ``calibration`` holds the exact calibration in the YAML layout of
-        :class:`inalign_core.imu.Calibration`.
+        ``calibration`` holds the reported calibration (:meth:`reported_calibration`, with the
+        magnetometer residuals) and ``exact_calibration`` the exact one (:meth:`calibration`),
+        both in the YAML layout of :class:`inalign_core.imu.Calibration`.
         """
 
         def lst(a: npt.ArrayLike) -> list[Any]:
             out: list[Any] = np.asarray(a, dtype=np.float64).tolist()
             return out
 
-        cal = self.calibration()
         return {
             "model": self.model,
             "convention": (
                 "raw = error_matrix @ true + bias + gauss_markov(t) + random_walk(t) + white "
                 "noise, then quantised; mag raw = soft_iron_distortion @ true + hard_iron + "
-                "noise; calibration: true = matrix @ (raw - bias), "
-                "true mag = soft_iron @ (raw - hard_iron)"
+                "noise; a calibration gives matrix @ (raw - bias), and soft_iron @ "
+                "(raw - hard_iron) for the mag; exact_calibration: the true signals; "
+                "calibration (the reported one, what a user's calibration file would hold): "
+                "gyro and accel exact, mag residual_soft_iron @ true mag + residual_hard_iron"
             ),
             "gyro": {
                 "bias_rad_s": lst(self.gyro_bias_rad_s),
@@ -1065,18 +1134,11 @@ class SensorErrors:
                 "soft_iron_distortion": lst(self.mag_soft_iron),
                 "noise_t": self.mag_noise_t,
                 "quantization_t": self.mag_quantization_t,
+                "residual_hard_iron_t": lst(self.mag_residual_hard_iron_t),
+                "residual_soft_iron": lst(self.mag_residual_soft_iron),
             },
-            "calibration": {
-                "gyro": {"bias_rad_s": lst(cal.gyro_bias_rad_s), "matrix": lst(cal.gyro_matrix)},
-                "accel": {
-                    "bias_m_s2": lst(cal.accel_bias_m_s2),
-                    "matrix": lst(cal.accel_matrix),
-                },
-                "mag": {
-                    "hard_iron_t": lst(cal.mag_hard_iron_t),
-                    "soft_iron": lst(cal.mag_soft_iron),
-                },
-            },
+            "calibration": self.reported_calibration().to_dict(),
+            "exact_calibration": self.calibration().to_dict(),
         }
 
 
@@ -1128,7 +1190,9 @@ class Simulation:
 
         Keys: ``generator``, ``scenario`` (all fields), ``seed``, ``t0_s``, ``rate_hz``,
         ``lat_deg``, ``lon_deg``, ``height_m``, ``initial_q_enu_flu``, ``swing_period_s``,
-        ``rest_windows`` (stamp pairs), ``magnetic_field`` and ``sensor_errors``.
+        ``rest_windows`` (stamp pairs), ``magnetic_field`` and ``sensor_errors``
+        (:meth:`SensorErrors.to_dict`: ``calibration`` the reported calibration,
+        ``exact_calibration`` the exact one).
         """
         sc = self.scenario
         inc = sc.inclination_rad

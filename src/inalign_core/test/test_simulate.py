@@ -11,6 +11,7 @@ import pytest
 from scipy import special
 
 from inalign_core import earth
+from inalign_core.imu import Calibration
 from inalign_core.rotation import (
     quat_conjugate,
     quat_multiply,
@@ -19,6 +20,7 @@ from inalign_core.rotation import (
 )
 from inalign_core.simulate import (
     SCENARIOS,
+    SENSOR_MODELS,
     Scenario,
     SensorErrorModel,
     SensorErrors,
@@ -458,7 +460,110 @@ def test_measurements_carry_the_reported_errors_with_the_stated_signs() -> None:
     np.testing.assert_allclose(gm[0], e.gyro_gm_initial_rad_s, rtol=1e-12)
 
 
-def test_calibration_from_reported_errors_recovers_the_true_signals() -> None:
+def _noise_free(model: SensorErrorModel) -> SensorErrorModel:
+    """The model without magnetometer noise and quantisation (exact comparisons)."""
+    return dataclasses.replace(model, mag_noise_t=0.0, mag_quantization_t=0.0)
+
+
+def test_reported_calibration_leaves_the_drawn_residual_hard_and_soft_iron() -> None:
+    # Independent route: the simulator's raw readings through the reported calibration
+    # must give R true + r, with R and r the drawn residuals, in every orientation.
+    sc = make_scenario("tumble", duration_s=40.0, rate_hz=50.0)
+    sim = simulate(sc, _noise_free(SensorErrorModel.gx2()), seed=2)
+    e = sim.sensor_errors
+    reported, exact = e.reported_calibration(), e.calibration()
+    corrected = reported.apply_mag(sim.mag_t)
+    expected = sim.truth.mag_t @ e.mag_residual_soft_iron.T + e.mag_residual_hard_iron_t
+    np.testing.assert_allclose(corrected, expected, rtol=0.0, atol=1e-18)
+    # The residuals are there (0.3 µT, 0.5 % σ), and the exact calibration has none.
+    assert 0.05e-6 < np.abs(corrected - sim.truth.mag_t).max() < 3e-6
+    np.testing.assert_allclose(exact.apply_mag(sim.mag_t), sim.truth.mag_t, atol=1e-18)
+    # Gyro and accelerometer: no residual, the exact sections.
+    for name in ("gyro_bias_rad_s", "gyro_matrix", "accel_bias_m_s2", "accel_matrix"):
+        np.testing.assert_array_equal(getattr(reported, name), getattr(exact, name))
+
+
+def test_reported_calibration_with_hard_iron_residual_only_is_off_by_that_offset() -> None:
+    model = dataclasses.replace(_noise_free(SensorErrorModel.gx2()), mag_residual_soft_iron_sigma=0)
+    sim = simulate(make_scenario("tumble", duration_s=20.0, rate_hz=50.0), model, seed=9)
+    r = sim.sensor_errors.mag_residual_hard_iron_t
+    offset = sim.sensor_errors.reported_calibration().apply_mag(sim.mag_t) - sim.truth.mag_t
+    np.testing.assert_allclose(offset, np.broadcast_to(r, offset.shape), rtol=0.0, atol=1e-18)
+    assert np.linalg.norm(r) > 0.05e-6
+
+
+@pytest.mark.parametrize(
+    ("preset", "hard_iron_t", "soft_iron"), [("gx2", 0.3e-6, 0.005), ("tactical", 0.1e-6, 0.001)]
+)
+def test_calibration_residuals_have_the_preset_sigmas(
+    preset: str, hard_iron_t: float, soft_iron: float
+) -> None:
+    model = SENSOR_MODELS[preset]()
+    draws = [model.draw(np.random.default_rng(seed)) for seed in range(300)]
+    r = np.array([e.mag_residual_hard_iron_t for e in draws])
+    soft = np.array([e.mag_residual_soft_iron for e in draws])
+    # 900 values each: the sample σ scatters by 1/sqrt(2 n) = 2.4 %, 8 % is 3.3 of that.
+    np.testing.assert_allclose(np.sqrt(np.mean(r**2)), hard_iron_t, rtol=0.08)
+    diagonal = soft[:, [0, 1, 2], [0, 1, 2]] - 1.0
+    np.testing.assert_allclose(np.sqrt(np.mean(diagonal**2)), soft_iron, rtol=0.08)
+    off = soft[:, [0, 0, 1], [1, 2, 2]]
+    np.testing.assert_allclose(np.sqrt(np.mean(off**2)), soft_iron / math.sqrt(2.0), rtol=0.08)
+    np.testing.assert_array_equal(soft, np.transpose(soft, (0, 2, 1)))
+
+
+def test_without_residuals_the_reported_calibration_is_the_exact_one() -> None:
+    model = dataclasses.replace(
+        SensorErrorModel.gx2(), mag_residual_hard_iron_sigma_t=0.0, mag_residual_soft_iron_sigma=0.0
+    )
+    e = model.draw(np.random.default_rng(4))
+    assert e.to_dict()["calibration"] == e.to_dict()["exact_calibration"]
+    ideal = simulate(make_scenario("static", duration_s=1.0), "ideal").errors
+    assert ideal["calibration"] == ideal["exact_calibration"] == Calibration().to_dict()
+
+
+def test_residual_sigmas_change_only_the_reported_calibration() -> None:
+    # The residuals are what the calibration leaves, not errors of the readings: with other
+    # residual sigmas a seed gives the same unit and the same record.
+    sc = make_scenario("tumble", duration_s=20.0, rate_hz=50.0)
+    gx2 = SensorErrorModel.gx2()
+    larger = dataclasses.replace(
+        gx2, mag_residual_hard_iron_sigma_t=2e-6, mag_residual_soft_iron_sigma=0.03
+    )
+    a, b = simulate(sc, gx2, seed=12), simulate(sc, larger, seed=12)
+    for name in ("gyro_rad_s", "accel_m_s2", "mag_t"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    ea, eb = a.errors, b.errors
+    for key in ("gyro", "accel", "exact_calibration"):
+        assert ea[key] == eb[key]
+    for key in ("hard_iron_t", "soft_iron_distortion", "noise_t"):
+        assert ea["mag"][key] == eb["mag"][key]
+    assert ea["calibration"]["gyro"] == eb["calibration"]["gyro"]
+    # The same normal draws, scaled by the sigmas.
+    np.testing.assert_allclose(
+        b.sensor_errors.mag_residual_hard_iron_t,
+        a.sensor_errors.mag_residual_hard_iron_t * (2e-6 / 0.3e-6),
+        rtol=1e-12,
+    )
+    assert ea["calibration"]["mag"] != eb["calibration"]["mag"]
+
+
+def test_truth_metadata_reports_the_reported_and_the_exact_calibration() -> None:
+    sim = simulate(make_scenario("static", duration_s=1.0), "gx2", seed=6)
+    errors = json.loads(json.dumps(sim.metadata(), allow_nan=False))["sensor_errors"]
+    reported = Calibration.from_dict(errors["calibration"])
+    exact = Calibration.from_dict(errors["exact_calibration"])
+    e = sim.sensor_errors
+    np.testing.assert_array_equal(
+        reported.mag_hard_iron_t, e.reported_calibration().mag_hard_iron_t
+    )
+    np.testing.assert_array_equal(reported.mag_soft_iron, e.reported_calibration().mag_soft_iron)
+    np.testing.assert_array_equal(exact.mag_hard_iron_t, e.mag_hard_iron_t)
+    np.testing.assert_allclose(exact.mag_soft_iron @ e.mag_soft_iron, np.eye(3), atol=1e-15)
+    np.testing.assert_array_equal(errors["mag"]["residual_hard_iron_t"], e.mag_residual_hard_iron_t)
+    assert not np.allclose(reported.mag_hard_iron_t, exact.mag_hard_iron_t, rtol=0.0, atol=1e-8)
+
+
+def test_exact_calibration_from_the_errors_recovers_the_true_signals() -> None:
     sc = make_scenario("tumble", duration_s=40.0, rate_hz=50.0)
     model = dataclasses.replace(
         SensorErrorModel.gx2(),
