@@ -47,7 +47,9 @@ Scenarios (:data:`SCENARIOS`)
     heading's), so every 8 cycles the unit is back where it started, in its initial heading,
     after turning a full circle twice. A leg of ``L`` metres takes ``drive_s L / drive_m``
     seconds (the pace of the other scenarios' drives). The default, 10 minutes, is a rest of
-    ``rest_s`` = 120 s and three rounds of the pattern (160 s each), ending at rest.
+    ``rest_s`` = 120 s and three rounds of the pattern (160 s each), ending at rest. It is
+    the indoor scenario: its field has a local disturbance of 0.3 µT per axis over 60 s by
+    default (the other scenarios have none unless asked).
 ``tumble``
     Rest, then roll, pitch and yaw advance at different constant rates (ramped in
     smoothly), about the sensor's own centre: the body directions of gravity and of the
@@ -92,10 +94,19 @@ residual is modelled for them).
 The Earth field in ENU is ``F [cos I sin D, cos I cos D, -sin I]`` (strength ``F``,
 inclination ``I`` positive downwards, declination ``D`` positive east); by default
 ``F = 50 µT``, ``D = 0`` and ``tan I = 2 tan(lat)`` (a dipole aligned with the spin axis).
+``D`` is the true declination: a filter may be told another one (say 0) and its heading is
+then off by the difference. Indoors the field at the sensor is the Earth field ``m^n`` plus a
+local disturbance ``d(t)`` (``Scenario.mag_disturbance_sigma_t``, ``mag_disturbance_tau_s``),
+modelled in ENU as a first-order Gauss-Markov vector of standard deviation σ per axis and
+correlation time τ, started from its stationary distribution and propagated exactly like the
+biases. The truth's magnetic field (``Truth.mag_t``) is then the field really at the sensor,
+``C_b^n (m^n + d(t))``: what an error-free magnetometer reads, and what the exact calibration
+recovers; the Earth field alone, what a filter's reference model knows, is ``C_b^n m^n``
+(:func:`exact_imu`, :attr:`Scenario.field_enu_t`).
 
 All randomness comes from one seed, split into independent streams (turn-on errors, and for
-each triad the Gauss-Markov, the random walk and the white noise), so the same seed gives the
-same data whether it is generated at once (:func:`simulate`) or in chunks
+each triad the Gauss-Markov, the random walk and the white noise, and the disturbance), so the
+same seed gives the same data whether it is generated at once (:func:`simulate`) or in chunks
 (:func:`iter_simulation`).
 """
 
@@ -420,7 +431,12 @@ class Scenario:
     inclination_deg : float or None
         Magnetic inclination (dip, positive down), deg; None for ``atan(2 tan(lat))``.
     declination_deg : float
-        Magnetic declination (positive east), deg.
+        True magnetic declination (positive east) of the simulated field, deg.
+    mag_disturbance_sigma_t, mag_disturbance_tau_s : float
+        Local field disturbance added to the Earth field: σ per ENU axis (T, 0 for none) and
+        correlation time (s) of its Gauss-Markov process, drawn from the seed. A property of
+        the place, not of the unit: a calibration tumble done away from iron and a drive
+        indoors can then use the same simulated unit (the same :class:`SensorErrors`).
     """
 
     name: str
@@ -450,6 +466,8 @@ class Scenario:
     field_t: float = 50e-6
     inclination_deg: float | None = None
     declination_deg: float = 0.0
+    mag_disturbance_sigma_t: float = 0.0
+    mag_disturbance_tau_s: float = 60.0
 
     def __post_init__(self) -> None:
         if self.name not in SCENARIOS:
@@ -458,14 +476,16 @@ class Scenario:
             )
         positive = (
             *("duration_s", "rate_hz", "arm_length_m", "ramp_s", "turn_s", "drive_s"),
-            *("stop_s", "hold_s", "rotate_s", "field_t"),
+            *("stop_s", "hold_s", "rotate_s", "field_t", "mag_disturbance_tau_s"),
         )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise SimulationError(f"scenario {self.name!r}: {name} must be > 0, got {value}")
-        if not (math.isfinite(self.rest_s) and self.rest_s >= 0.0):
-            raise SimulationError(f"scenario {self.name!r}: rest_s must be >= 0, got {self.rest_s}")
+        for name in ("rest_s", "mag_disturbance_sigma_t"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise SimulationError(f"scenario {self.name!r}: {name} must be >= 0, got {value}")
         if self.name == "six-position" and self.rest_s <= 0.0:
             raise SimulationError("scenario 'six-position': rest_s (the first hold) must be > 0")
         if not -90.0 < self.lat_deg < 90.0:
@@ -506,7 +526,7 @@ class Scenario:
 
     @property
     def field_enu_t(self) -> FloatArray:
-        """Earth magnetic field in ENU, T, shape (3,)."""
+        """Earth magnetic field in ENU (without the local disturbance), T, shape (3,)."""
         inc = self.inclination_rad
         dec = self.declination_deg * _DEG
         return self.field_t * np.array(
@@ -601,7 +621,13 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "static-pendulum": _factory("static-pendulum", duration_s=180.0, rest_s=120.0),
     "turns": _factory("turns", duration_s=120.0, rest_s=30.0),
     "stop-and-go": _factory("stop-and-go", duration_s=120.0, rest_s=30.0),
-    "stop-turn-go": _factory("stop-turn-go", duration_s=600.0, rest_s=120.0),
+    "stop-turn-go": _factory(
+        "stop-turn-go",
+        duration_s=600.0,
+        rest_s=120.0,
+        mag_disturbance_sigma_t=0.3e-6,
+        mag_disturbance_tau_s=60.0,
+    ),
     "tumble": _factory("tumble", duration_s=190.0, rest_s=10.0),
     "six-position": _factory("six-position", duration_s=120.0, rest_s=15.0),
 }
@@ -648,7 +674,13 @@ class Truth:
     accel_m_s2 : ndarray, shape (N, 3)
         Exact specific force f^b, m/s².
     mag_t : ndarray, shape (N, 3)
-        Exact Earth magnetic field in body axes, T.
+        Exact magnetic field at the sensor in body axes, T: the Earth field plus the local
+        disturbance (what an error-free magnetometer reads, and what the exact calibration
+        recovers from the raw readings).
+    mag_disturbance_enu_t : ndarray, shape (N, 3)
+        The local disturbance included in ``mag_t``, in ENU, T (zero from :func:`exact_imu`,
+        which knows only the Earth field; :func:`iter_simulation` draws it). The Earth field
+        alone in body axes is ``quat_rotate(quat_conjugate(q_enu_flu), scenario.field_enu_t)``.
     """
 
     q_enu_flu: FloatArray
@@ -660,6 +692,7 @@ class Truth:
     gyro_rad_s: FloatArray
     accel_m_s2: FloatArray
     mag_t: FloatArray
+    mag_disturbance_enu_t: FloatArray
 
 
 def _c_ecef_enu(lat: FloatArray, lon: FloatArray) -> FloatArray:
@@ -688,6 +721,8 @@ def exact_imu(scenario: Scenario, time_s: npt.ArrayLike) -> Truth:
     Returns
     -------
     Truth
+        With the Earth field only (the local disturbance is a random process, drawn from the
+        seed by :func:`iter_simulation`).
     """
     t = np.atleast_1d(np.asarray(time_s, dtype=np.float64))
     if t.ndim != 1:
@@ -713,7 +748,8 @@ def exact_imu(scenario: Scenario, time_s: npt.ArrayLike) -> Truth:
     q_n_b = quat_multiply(q_n_t, kin.q_t_b)
     vel_n = np.einsum("nij,nj->ni", c_n_t, kin.vel_m_s)
     mag = quat_rotate(quat_conjugate(q_n_b), scenario.field_enu_t)
-    return Truth(q_n_b, kin.pos_m, vel_n, lat, lon, h, gyro, accel, mag)
+    no_disturbance = np.zeros((t.shape[0], 3))
+    return Truth(q_n_b, kin.pos_m, vel_n, lat, lon, h, gyro, accel, mag, no_disturbance)
 
 
 def _dcm_to_quat_near_identity(c: FloatArray) -> FloatArray:
@@ -749,6 +785,8 @@ class SensorErrorModel:
     and the residual soft-iron deviation, drawn like the soft iron (``I + (A + Aᵀ)/2`` with
     ``A`` normal of that σ: σ on the diagonal, σ/√2 off it). They change no reading, only
     :meth:`SensorErrors.reported_calibration`.
+
+    The local field disturbance is the place's, not the unit's: see :class:`Scenario`.
     """
 
     name: str
@@ -1048,7 +1086,8 @@ class SensorErrors:
         """The exact calibration: it removes the deterministic errors exactly.
 
         ``Calibration.apply_*(raw)`` then returns the true signal plus the noise and the
-        Gauss-Markov / random-walk part of the bias (through ``M⁻¹``). It is
+        Gauss-Markov / random-walk part of the bias (through ``M⁻¹``); for the magnetometer
+        the true field at the sensor (local disturbance included) plus the noise. It is
         ``exact_calibration`` in :meth:`to_dict`. A user's calibration is never this good:
         see :meth:`reported_calibration`.
         """
@@ -1100,10 +1139,11 @@ class SensorErrors:
             "convention": (
                 "raw = error_matrix @ true + bias + gauss_markov(t) + random_walk(t) + white "
                 "noise, then quantised; mag raw = soft_iron_distortion @ true + hard_iron + "
-                "noise; a calibration gives matrix @ (raw - bias), and soft_iron @ "
-                "(raw - hard_iron) for the mag; exact_calibration: the true signals; "
-                "calibration (the reported one, what a user's calibration file would hold): "
-                "gyro and accel exact, mag residual_soft_iron @ true mag + residual_hard_iron"
+                "noise, true mag = the field at the sensor (Earth field + local disturbance); "
+                "a calibration gives matrix @ (raw - bias), and soft_iron @ (raw - hard_iron) "
+                "for the mag; exact_calibration: the true signals; calibration (the reported "
+                "one, what a user's calibration file would hold): gyro and accel exact, mag "
+                "residual_soft_iron @ true mag + residual_hard_iron"
             ),
             "gyro": {
                 "bias_rad_s": lst(self.gyro_bias_rad_s),
@@ -1158,7 +1198,8 @@ class Simulation:
     gyro_rad_s, accel_m_s2, mag_t : ndarray, shape (N, 3)
         Measured angular rate (rad/s), specific force (m/s²) and magnetic field (T), FLU.
     truth : Truth
-        True state and error-free signals at the same samples.
+        True state and error-free signals at the same samples (the magnetic field with the
+        local disturbance: the field at the sensor).
     gyro_bias_rad_s, accel_bias_m_s2 : ndarray, shape (N, 3)
         True additive bias at each sample (turn-on plus Gauss-Markov).
     sensor_errors : SensorErrors
@@ -1190,9 +1231,10 @@ class Simulation:
 
         Keys: ``generator``, ``scenario`` (all fields), ``seed``, ``t0_s``, ``rate_hz``,
         ``lat_deg``, ``lon_deg``, ``height_m``, ``initial_q_enu_flu``, ``swing_period_s``,
-        ``rest_windows`` (stamp pairs), ``magnetic_field`` and ``sensor_errors``
-        (:meth:`SensorErrors.to_dict`: ``calibration`` the reported calibration,
-        ``exact_calibration`` the exact one).
+        ``rest_windows`` (stamp pairs), ``magnetic_field`` (the true Earth field: its
+        declination is the true one, which a filter need not be told; and the local
+        disturbance's parameters) and ``sensor_errors`` (:meth:`SensorErrors.to_dict`:
+        ``calibration`` the reported calibration, ``exact_calibration`` the exact one).
         """
         sc = self.scenario
         inc = sc.inclination_rad
@@ -1209,10 +1251,17 @@ class Simulation:
             "swing_period_s": sc.swing_period_s,
             "rest_windows": [[a, b] for a, b in self.rest_windows],
             "magnetic_field": {
+                "note": (
+                    "the true Earth field the data were made with: a filter told another "
+                    "declination (e.g. 0) errs in heading by the difference; the field at the "
+                    "sensor (truth mag) adds the local disturbance, a Gauss-Markov ENU vector"
+                ),
                 "strength_t": sc.field_t,
                 "inclination_deg": inc / _DEG,
-                "declination_deg": sc.declination_deg,
-                "enu_t": sc.field_enu_t.tolist(),
+                "true_declination_deg": sc.declination_deg,
+                "earth_enu_t": sc.field_enu_t.tolist(),
+                "disturbance_sigma_t": sc.mag_disturbance_sigma_t,
+                "disturbance_tau_s": sc.mag_disturbance_tau_s,
             },
             "sensor_errors": self.errors,
         }
@@ -1309,7 +1358,8 @@ def iter_simulation(
     seed : int or numpy Generator
         Source of all randomness; the same seed gives the same record for any chunking.
     ideal : bool
-        If true, no sensor errors at all whatever ``imu`` says.
+        If true, no sensor errors at all whatever ``imu`` says (the scenario's local field
+        disturbance stays: it is the field an ideal magnetometer measures).
     chunk_samples : int
         Samples per chunk (the last may be shorter).
 
@@ -1320,16 +1370,17 @@ def iter_simulation(
     """
     if chunk_samples < 1:
         raise SimulationError(f"chunk_samples must be >= 1, got {chunk_samples}")
+    # Streams: 0 turn-on errors, 1/2 gyro/accel Gauss-Markov, 3/4/5 gyro/accel/mag white
+    # noise, 6/7 gyro/accel random walk, 8 the local field disturbance. A stream added at the
+    # end leaves the others as they were (spawned children depend on their index only).
     if isinstance(seed, np.random.Generator):
-        streams = seed.spawn(8)
+        streams = seed.spawn(9)
         seed_value: int | None = None
     else:
-        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(8)]
+        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(9)]
         seed_value = int(seed)
     errors = _resolve_errors(imu, ideal, streams[0])
     dt = 1.0 / scenario.rate_hz
-    # Streams: 0 turn-on errors, 1/2 gyro/accel Gauss-Markov, 3/4/5 gyro/accel/mag white
-    # noise, 6/7 gyro/accel random walk.
     gyro_bias_process = _BiasProcess(
         errors.gyro_gm_initial_rad_s,
         errors.gyro_bias_instability_rad_s,
@@ -1348,6 +1399,19 @@ def iter_simulation(
         streams[2],
         streams[7],
     )
+    # The disturbance is a Gauss-Markov vector like a bias (no random walk): the same exact
+    # recursion, carried over from chunk to chunk.
+    disturbance_sigma = scenario.mag_disturbance_sigma_t
+    disturbance_process = _BiasProcess(
+        disturbance_sigma * streams[8].standard_normal(3),  # stationary start
+        disturbance_sigma,
+        scenario.mag_disturbance_tau_s,
+        0.0,
+        dt,
+        streams[8],
+        streams[8],
+    )
+    field_enu_t = scenario.field_enu_t
     gyro_sigma = errors.gyro_arw_rad_sqrt_s * math.sqrt(scenario.rate_hz)
     accel_sigma = errors.accel_vrw_m_s_sqrt_s * math.sqrt(scenario.rate_hz)
     windows = [(scenario.t0_s + a, scenario.t0_s + b) for a, b in scenario.rest_windows_s()]
@@ -1361,6 +1425,13 @@ def iter_simulation(
         n = min(chunk_samples, n_total - k0)
         time_s = np.arange(k0, k0 + n, dtype=np.float64) / scenario.rate_hz
         truth = exact_imu(scenario, time_s)
+        disturbance = disturbance_process.next(n)
+        if disturbance_sigma > 0.0:
+            truth = dataclasses.replace(
+                truth,
+                mag_t=quat_rotate(quat_conjugate(truth.q_enu_flu), field_enu_t + disturbance),
+                mag_disturbance_enu_t=disturbance,
+            )
         gyro_bias = errors.gyro_bias_rad_s + gyro_bias_process.next(n)
         accel_bias = errors.accel_bias_m_s2 + accel_bias_process.next(n)
         gyro = truth.gyro_rad_s @ m_gyro.T + gyro_bias + white(gyro_sigma, streams[3], n)

@@ -11,6 +11,7 @@ import pytest
 from scipy import special
 
 from inalign_core import earth
+from inalign_core.coarse import coarse_alignment
 from inalign_core.imu import Calibration
 from inalign_core.rotation import (
     quat_conjugate,
@@ -336,6 +337,113 @@ def test_magnetometer_reads_the_dipole_field_in_body_axes() -> None:
         [math.cos(inc) * math.cos(10 * DEG), -math.cos(inc) * math.sin(10 * DEG), -math.sin(inc)]
     )
     np.testing.assert_allclose(sim.mag_t, np.broadcast_to(expected, sim.mag_t.shape), atol=1e-18)
+
+
+def test_metadata_declination_is_the_true_one_a_filter_told_zero_errs_by_it() -> None:
+    sc = make_scenario("static", duration_s=1.0, yaw_deg=20.0, declination_deg=7.5)
+    sim = simulate(sc, ideal=True)
+    field = json.loads(json.dumps(sim.metadata()))["magnetic_field"]
+    assert field["true_declination_deg"] == 7.5
+    np.testing.assert_array_equal(field["earth_enu_t"], sc.field_enu_t)
+    f, m = sim.accel_m_s2.mean(axis=0), sim.mag_t.mean(axis=0)
+    true_yaw = float(quat_to_euler(sim.truth.q_enu_flu[0])[2])
+    told = coarse_alignment(f, m, declination_rad=math.radians(field["true_declination_deg"]))
+    told_zero = coarse_alignment(f, m, declination_rad=0.0)
+    assert float(told.yaw_rad) == pytest.approx(true_yaw, abs=1e-12)
+    # Magnetic north taken for true north: the ENU yaw is too large by the east declination.
+    assert float(told_zero.yaw_rad) - true_yaw == pytest.approx(7.5 * DEG, abs=1e-12)
+
+
+# --- local field disturbance -----------------------------------------------------------------
+
+
+def _disturbed(name: str = "static", **fields: float) -> Scenario:
+    return make_scenario(name, mag_disturbance_sigma_t=1e-6, mag_disturbance_tau_s=5.0, **fields)
+
+
+def test_field_disturbance_has_its_sigma_and_correlation_time() -> None:
+    sigma, tau = 1e-6, 5.0
+    sc = _disturbed(duration_s=4000.0, rate_hz=10.0)
+    d = simulate(sc, ideal=True, seed=1).truth.mag_disturbance_enu_t
+    np.testing.assert_allclose(d.std(axis=0), sigma, rtol=0.1)
+    np.testing.assert_allclose(np.abs(d.mean(axis=0)), 0.0, atol=0.15 * sigma)
+    lag = int(tau * sc.rate_hz)
+    x = d - d.mean(axis=0)
+    rho = (x[:-lag] * x[lag:]).mean(axis=0) / (x * x).mean(axis=0)
+    np.testing.assert_allclose(rho, math.exp(-1.0), atol=0.1)
+    # Over ten correlation times it has forgotten where it was.
+    far = 10 * lag
+    rho_far = (x[:-far] * x[far:]).mean(axis=0) / (x * x).mean(axis=0)
+    np.testing.assert_allclose(rho_far, 0.0, atol=0.1)
+
+
+def test_truth_field_is_the_earth_field_plus_the_disturbance_in_enu() -> None:
+    sc = _disturbed("stop-turn-go", duration_s=200.0, rest_s=20.0)
+    sim = simulate(sc, _noise_free(SensorErrorModel.gx2()), seed=3)
+    q_b_n = quat_conjugate(sim.truth.q_enu_flu)
+    d = sim.truth.mag_disturbance_enu_t
+    np.testing.assert_allclose(
+        sim.truth.mag_t, quat_rotate(q_b_n, sc.field_enu_t + d), rtol=0.0, atol=1e-18
+    )
+    # exact_imu knows the Earth field only; the exact calibration recovers the field at the
+    # sensor, disturbance included.
+    earth_only = exact_imu(sc, np.arange(sc.n_samples) / sc.rate_hz)
+    np.testing.assert_array_equal(earth_only.mag_disturbance_enu_t, 0.0)
+    np.testing.assert_allclose(
+        sim.truth.mag_t - earth_only.mag_t, quat_rotate(q_b_n, d), rtol=0.0, atol=1e-18
+    )
+    calibrated = sim.sensor_errors.calibration().apply_mag(sim.mag_t)
+    np.testing.assert_allclose(calibrated, sim.truth.mag_t, rtol=0.0, atol=1e-18)
+    # It moves during the run, rests included (it is the place's field changing).
+    rest = _rest_mask(sim.stamps, sim.rest_windows[0])
+    assert np.ptp(d[rest], axis=0).min() > 0.1e-6
+
+
+def test_field_disturbance_is_the_same_for_any_chunking() -> None:
+    sc = _disturbed("stop-turn-go", duration_s=25.0, rest_s=5.0, rate_hz=50.0)
+    whole = simulate(sc, "gx2", seed=11)
+    for size in (1, 37, 777):
+        chunks = list(iter_simulation(sc, "gx2", seed=11, chunk_samples=size))
+        for name in ("mag_t", "gyro_rad_s"):
+            np.testing.assert_array_equal(
+                np.concatenate([getattr(ch, name) for ch in chunks]), getattr(whole, name)
+            )
+        for name in ("mag_t", "mag_disturbance_enu_t"):
+            np.testing.assert_array_equal(
+                np.concatenate([getattr(ch.truth, name) for ch in chunks]),
+                getattr(whole.truth, name),
+            )
+    assert np.ptp(whole.truth.mag_disturbance_enu_t, axis=0).min() > 0.0
+
+
+def test_field_disturbance_draws_from_its_own_stream() -> None:
+    # The same seed with and without a disturbance: the same unit, the same noise; only the
+    # field differs, by the disturbance seen through the soft iron.
+    model = dataclasses.replace(SensorErrorModel.gx2(), mag_quantization_t=0.0)
+    clean = make_scenario("static-pendulum", duration_s=30.0, rest_s=10.0)
+    a = simulate(clean, model, seed=21)
+    b = simulate(dataclasses.replace(clean, mag_disturbance_sigma_t=0.3e-6), model, seed=21)
+    assert a.errors == b.errors
+    for name in ("gyro_rad_s", "accel_m_s2", "gyro_bias_rad_s", "accel_bias_m_s2"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    d_body = quat_rotate(quat_conjugate(b.truth.q_enu_flu), b.truth.mag_disturbance_enu_t)
+    np.testing.assert_allclose(
+        b.mag_t - a.mag_t, d_body @ b.sensor_errors.mag_soft_iron.T, rtol=0.0, atol=1e-19
+    )
+    assert np.abs(d_body).max() > 0.1e-6
+    np.testing.assert_array_equal(a.truth.mag_disturbance_enu_t, 0.0)
+
+
+def test_stop_turn_go_is_indoors_other_scenarios_have_no_disturbance() -> None:
+    sim = simulate("stop-turn-go", "gx2", seed=0)
+    d = sim.truth.mag_disturbance_enu_t
+    # σ 0.3 µT over 60 s: ten minutes hold only about ten correlation times, so the
+    # spread of one run is σ only roughly.
+    assert 0.1e-6 < float(np.sqrt(np.mean(d**2))) < 0.6e-6
+    meta = sim.metadata()["magnetic_field"]
+    assert (meta["disturbance_sigma_t"], meta["disturbance_tau_s"]) == (0.3e-6, 60.0)
+    for name in ("static", "tumble", "six-position", "stop-and-go"):
+        assert SCENARIOS[name]().mag_disturbance_sigma_t == 0.0
 
 
 # --- sensor errors ---------------------------------------------------------------------------
