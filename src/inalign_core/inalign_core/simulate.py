@@ -38,6 +38,18 @@ Scenarios (:data:`SCENARIOS`)
 ``stop-and-go``
     Rest, then repeated straight drives of ``drive_m`` forward, each followed by a stop
     (rest) of ``stop_s``.
+``stop-turn-go``
+    Rest, then repeated cycles of: a straight drive forward, a stop of ``stop_s``, a turn in
+    place about the vertical by ``turn_deg`` (always the same way: counter-clockwise seen from
+    above for a positive angle, i.e. to the left), another stop of ``stop_s``. The drive
+    lengths follow ``drive_pattern_m`` cyclically, by default 2, 3, 4, 3, 4, 3, 2, 3 m: with
+    quarter turns the eight legs close the path (each heading's legs sum to the opposite
+    heading's), so every 8 cycles the unit is back where it started, in its initial heading,
+    after turning a full circle twice. A leg of ``L`` metres takes ``drive_s L / drive_m``
+    seconds (the pace of the other scenarios' drives). The default, 10 minutes, is a rest of
+    ``rest_s`` = 120 s and three rounds of the pattern (160 s each), ending at rest. It is
+    the indoor scenario: its field has a local disturbance of 0.3 µT per axis over 60 s by
+    default (the other scenarios have none unless asked).
 ``tumble``
     Rest, then roll, pitch and yaw advance at different constant rates (ramped in
     smoothly), about the sensor's own centre: the body directions of gravity and of the
@@ -69,13 +81,32 @@ it is ``true ≈ M⁻¹ (raw - b)`` (:class:`inalign_core.imu.Calibration` form:
 ``matrix = M⁻¹``). The magnetometer reads ``raw = S @ true + h + w`` with a symmetric
 near-identity soft-iron matrix ``S`` and a hard-iron offset ``h`` in tesla.
 
+Two calibrations are reported. The *exact* one (:meth:`SensorErrors.calibration`,
+``exact_calibration`` in the truth metadata) undoes ``M``, ``b``, ``S`` and ``h`` exactly.
+The *reported* one (:meth:`SensorErrors.reported_calibration`, ``calibration`` in the truth
+metadata, what ``inalign simulate --calibration-out`` writes) is what a good but imperfect
+magnetometer calibration (``inalign calibrate mag``) leaves: applied to the raw field it gives
+``R @ true + r`` (plus the noise through it), with ``r`` the residual hard iron (T) and ``R``
+the residual soft iron (symmetric, near identity), i.e. ``soft_iron = R S⁻¹`` and
+``hard_iron = h - S R⁻¹ r``. Its gyro and accelerometer sections are the exact ones (no
+residual is modelled for them).
+
 The Earth field in ENU is ``F [cos I sin D, cos I cos D, -sin I]`` (strength ``F``,
 inclination ``I`` positive downwards, declination ``D`` positive east); by default
 ``F = 50 µT``, ``D = 0`` and ``tan I = 2 tan(lat)`` (a dipole aligned with the spin axis).
+``D`` is the true declination: a filter may be told another one (say 0) and its heading is
+then off by the difference. Indoors the field at the sensor is the Earth field ``m^n`` plus a
+local disturbance ``d(t)`` (``Scenario.mag_disturbance_sigma_t``, ``mag_disturbance_tau_s``),
+modelled in ENU as a first-order Gauss-Markov vector of standard deviation σ per axis and
+correlation time τ, started from its stationary distribution and propagated exactly like the
+biases. The truth's magnetic field (``Truth.mag_t``) is then the field really at the sensor,
+``C_b^n (m^n + d(t))``: what an error-free magnetometer reads, and what the exact calibration
+recovers; the Earth field alone, what a filter's reference model knows, is ``C_b^n m^n``
+(:func:`exact_imu`, :attr:`Scenario.field_enu_t`).
 
 All randomness comes from one seed, split into independent streams (turn-on errors, and for
-each triad the Gauss-Markov, the random walk and the white noise), so the same seed gives the
-same data whether it is generated at once (:func:`simulate`) or in chunks
+each triad the Gauss-Markov, the random walk and the white noise, and the disturbance), so the
+same seed gives the same data whether it is generated at once (:func:`simulate`) or in chunks
 (:func:`iter_simulation`).
 """
 
@@ -387,7 +418,10 @@ class Scenario:
         Pendulum arm, swing amplitude (roll), secondary pitch wobble amplitude, and the time
         over which the swing (or the tumble rate) builds up.
     turn_deg, turn_s, drive_m, drive_s, stop_s : float
-        ``turns`` and ``stop-and-go``: turn angle and time, drive length and time, stop time.
+        ``turns``, ``stop-and-go`` and ``stop-turn-go``: turn angle (positive
+        counter-clockwise seen from above) and time, drive length and time, stop time.
+    drive_pattern_m : tuple of float
+        ``stop-turn-go``: the lengths of its drives, m, repeated in this order.
     hold_s, rotate_s : float
         ``six-position``: length of each hold after the first, and of each rotation.
     tumble_rates_deg_s : tuple of 3 float
@@ -397,7 +431,12 @@ class Scenario:
     inclination_deg : float or None
         Magnetic inclination (dip, positive down), deg; None for ``atan(2 tan(lat))``.
     declination_deg : float
-        Magnetic declination (positive east), deg.
+        True magnetic declination (positive east) of the simulated field, deg.
+    mag_disturbance_sigma_t, mag_disturbance_tau_s : float
+        Local field disturbance added to the Earth field: σ per ENU axis (T, 0 for none) and
+        correlation time (s) of its Gauss-Markov process, drawn from the seed. A property of
+        the place, not of the unit: a calibration tumble done away from iron and a drive
+        indoors can then use the same simulated unit (the same :class:`SensorErrors`).
     """
 
     name: str
@@ -420,12 +459,15 @@ class Scenario:
     drive_m: float = 2.0
     drive_s: float = 4.0
     stop_s: float = 5.0
+    drive_pattern_m: tuple[float, ...] = (2.0, 3.0, 4.0, 3.0, 4.0, 3.0, 2.0, 3.0)
     hold_s: float = 15.0
     rotate_s: float = 5.0
     tumble_rates_deg_s: tuple[float, float, float] = (25.3, 2.1, 8.9)
     field_t: float = 50e-6
     inclination_deg: float | None = None
     declination_deg: float = 0.0
+    mag_disturbance_sigma_t: float = 0.0
+    mag_disturbance_tau_s: float = 60.0
 
     def __post_init__(self) -> None:
         if self.name not in SCENARIOS:
@@ -434,14 +476,16 @@ class Scenario:
             )
         positive = (
             *("duration_s", "rate_hz", "arm_length_m", "ramp_s", "turn_s", "drive_s"),
-            *("stop_s", "hold_s", "rotate_s", "field_t"),
+            *("stop_s", "hold_s", "rotate_s", "field_t", "mag_disturbance_tau_s"),
         )
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise SimulationError(f"scenario {self.name!r}: {name} must be > 0, got {value}")
-        if not (math.isfinite(self.rest_s) and self.rest_s >= 0.0):
-            raise SimulationError(f"scenario {self.name!r}: rest_s must be >= 0, got {self.rest_s}")
+        for name in ("rest_s", "mag_disturbance_sigma_t"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise SimulationError(f"scenario {self.name!r}: {name} must be >= 0, got {value}")
         if self.name == "six-position" and self.rest_s <= 0.0:
             raise SimulationError("scenario 'six-position': rest_s (the first hold) must be > 0")
         if not -90.0 < self.lat_deg < 90.0:
@@ -450,6 +494,11 @@ class Scenario:
             raise SimulationError(f"amplitude_deg must be in [0, 180), got {self.amplitude_deg}")
         if self.duration_s * self.rate_hz < 1.0:
             raise SimulationError("duration_s * rate_hz must give at least one sample")
+        pattern = self.drive_pattern_m
+        if not pattern or not all(math.isfinite(x) and x > 0.0 for x in pattern):
+            raise SimulationError(
+                f"scenario {self.name!r}: drive_pattern_m must be lengths > 0, got {pattern}"
+            )
 
     # -- derived quantities ------------------------------------------------------------------
 
@@ -477,7 +526,7 @@ class Scenario:
 
     @property
     def field_enu_t(self) -> FloatArray:
-        """Earth magnetic field in ENU, T, shape (3,)."""
+        """Earth magnetic field in ENU (without the local disturbance), T, shape (3,)."""
         inc = self.inclination_rad
         dec = self.declination_deg * _DEG
         return self.field_t * np.array(
@@ -526,10 +575,20 @@ class Scenario:
         else:
             if self.rest_s > 0.0:
                 b.rest(self.rest_s)
+            leg = 0
             while b.length_s < self.duration_s:
                 if name == "turns":
                     b.turn(self.turn_deg * _DEG, self.turn_s)
                     b.drive(self.drive_m, self.drive_s)
+                elif name == "stop-turn-go":
+                    length_m = self.drive_pattern_m[leg % len(self.drive_pattern_m)]
+                    leg += 1
+                    # The pace of a drive_m drive in drive_s: longer legs take longer, so
+                    # no leg is driven harder than the others.
+                    b.drive(length_m, self.drive_s * length_m / self.drive_m)
+                    b.rest(self.stop_s)
+                    b.turn(self.turn_deg * _DEG, self.turn_s)
+                    b.rest(self.stop_s)
                 else:  # stop-and-go
                     b.drive(self.drive_m, self.drive_s)
                     b.rest(self.stop_s)
@@ -562,6 +621,13 @@ SCENARIOS: dict[str, Callable[[], Scenario]] = {
     "static-pendulum": _factory("static-pendulum", duration_s=180.0, rest_s=120.0),
     "turns": _factory("turns", duration_s=120.0, rest_s=30.0),
     "stop-and-go": _factory("stop-and-go", duration_s=120.0, rest_s=30.0),
+    "stop-turn-go": _factory(
+        "stop-turn-go",
+        duration_s=600.0,
+        rest_s=120.0,
+        mag_disturbance_sigma_t=0.3e-6,
+        mag_disturbance_tau_s=60.0,
+    ),
     "tumble": _factory("tumble", duration_s=190.0, rest_s=10.0),
     "six-position": _factory("six-position", duration_s=120.0, rest_s=15.0),
 }
@@ -608,7 +674,13 @@ class Truth:
     accel_m_s2 : ndarray, shape (N, 3)
         Exact specific force f^b, m/s².
     mag_t : ndarray, shape (N, 3)
-        Exact Earth magnetic field in body axes, T.
+        Exact magnetic field at the sensor in body axes, T: the Earth field plus the local
+        disturbance (what an error-free magnetometer reads, and what the exact calibration
+        recovers from the raw readings).
+    mag_disturbance_enu_t : ndarray, shape (N, 3)
+        The local disturbance included in ``mag_t``, in ENU, T (zero from :func:`exact_imu`,
+        which knows only the Earth field; :func:`iter_simulation` draws it). The Earth field
+        alone in body axes is ``quat_rotate(quat_conjugate(q_enu_flu), scenario.field_enu_t)``.
     """
 
     q_enu_flu: FloatArray
@@ -620,6 +692,7 @@ class Truth:
     gyro_rad_s: FloatArray
     accel_m_s2: FloatArray
     mag_t: FloatArray
+    mag_disturbance_enu_t: FloatArray
 
 
 def _c_ecef_enu(lat: FloatArray, lon: FloatArray) -> FloatArray:
@@ -648,6 +721,8 @@ def exact_imu(scenario: Scenario, time_s: npt.ArrayLike) -> Truth:
     Returns
     -------
     Truth
+        With the Earth field only (the local disturbance is a random process, drawn from the
+        seed by :func:`iter_simulation`).
     """
     t = np.atleast_1d(np.asarray(time_s, dtype=np.float64))
     if t.ndim != 1:
@@ -673,7 +748,8 @@ def exact_imu(scenario: Scenario, time_s: npt.ArrayLike) -> Truth:
     q_n_b = quat_multiply(q_n_t, kin.q_t_b)
     vel_n = np.einsum("nij,nj->ni", c_n_t, kin.vel_m_s)
     mag = quat_rotate(quat_conjugate(q_n_b), scenario.field_enu_t)
-    return Truth(q_n_b, kin.pos_m, vel_n, lat, lon, h, gyro, accel, mag)
+    no_disturbance = np.zeros((t.shape[0], 3))
+    return Truth(q_n_b, kin.pos_m, vel_n, lat, lon, h, gyro, accel, mag, no_disturbance)
 
 
 def _dcm_to_quat_near_identity(c: FloatArray) -> FloatArray:
@@ -703,6 +779,14 @@ class SensorErrorModel:
     ``[min, max]`` (so a preset's stated range is a guarantee); scale factors, misalignment
     entries, hard iron and soft-iron deviations are zero-mean normal with the given sigma.
     Rate random walk (``*_rrw_*``) adds a random walk, starting at zero, to the bias.
+
+    ``mag_residual_hard_iron_sigma_t`` and ``mag_residual_soft_iron_sigma`` are the errors the
+    reported calibration leaves (see the module docstring): the residual offset per axis, T,
+    and the residual soft-iron deviation, drawn like the soft iron (``I + (A + Aᵀ)/2`` with
+    ``A`` normal of that σ: σ on the diagonal, σ/√2 off it). They change no reading, only
+    :meth:`SensorErrors.reported_calibration`.
+
+    The local field disturbance is the place's, not the unit's: see :class:`Scenario`.
     """
 
     name: str
@@ -726,6 +810,8 @@ class SensorErrorModel:
     mag_soft_iron_sigma: float = 0.0
     mag_noise_t: float = 0.0
     mag_quantization_t: float = 0.0
+    mag_residual_hard_iron_sigma_t: float = 0.0
+    mag_residual_soft_iron_sigma: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("gyro_bias_range_rad_s", "accel_bias_range_m_s2"):
@@ -797,7 +883,8 @@ class SensorErrorModel:
         0.12 m/s/√h, instability 0.5 mg over 100 s (at the time of writing). Added here:
         scale factor 0.2 % and misalignment 1 mrad (σ), quantisation of a 16-bit converter
         over ±300 deg/s, ±5 g and ±1.2 G; magnetometer hard iron 2 µT, soft iron 2 % (σ),
-        noise 0.1 µT per sample.
+        noise 0.1 µT per sample; what its calibration leaves: residual hard iron 0.3 µT and
+        soft iron 0.5 % (σ).
         """
         return cls.from_noise_model(
             "gx2",
@@ -812,6 +899,8 @@ class SensorErrorModel:
             mag_soft_iron_sigma=0.02,
             mag_noise_t=0.1e-6,
             mag_quantization_t=2.4e-4 / 65536.0,
+            mag_residual_hard_iron_sigma_t=0.3e-6,
+            mag_residual_soft_iron_sigma=0.005,
         )
 
     @classmethod
@@ -821,7 +910,7 @@ class SensorErrorModel:
         Gyro turn-on bias 0.5-1.5 deg/h, ARW 0.05 deg/√h; accelerometer turn-on bias
         50-150 µg (tighter than the noise model's 1 mg prior), VRW 0.03 m/s/√h; scale
         factor and misalignment 100 ppm and 0.1 mrad (σ); magnetometer hard iron 0.5 µT,
-        soft iron 0.5 %, noise 0.05 µT.
+        soft iron 0.5 %, noise 0.05 µT; calibration residuals 0.1 µT and 0.1 %.
         """
         micro_g = 1e-6 * STANDARD_GRAVITY_M_S2
         return cls.from_noise_model(
@@ -837,10 +926,16 @@ class SensorErrorModel:
             mag_hard_iron_sigma_t=0.5e-6,
             mag_soft_iron_sigma=0.005,
             mag_noise_t=0.05e-6,
+            mag_residual_hard_iron_sigma_t=0.1e-6,
+            mag_residual_soft_iron_sigma=0.001,
         )
 
     def draw(self, rng: np.random.Generator) -> SensorErrors:
-        """One realisation of the turn-on errors (and the Gauss-Markov starting values)."""
+        """One realisation of the turn-on errors (and the Gauss-Markov starting values).
+
+        The same number of values is drawn whatever the sigmas, so each error depends on the
+        seed and its own sigma only, not on the other fields of the model.
+        """
 
         def bias(lo_hi: tuple[float, float]) -> FloatArray:
             lo, hi = lo_hi
@@ -853,7 +948,7 @@ class SensorErrorModel:
             return np.asarray(m, dtype=np.float64)
 
         soft = self.mag_soft_iron_sigma * rng.standard_normal((3, 3))
-        return SensorErrors(
+        errors = SensorErrors(
             model=self.name,
             gyro_bias_rad_s=bias(self.gyro_bias_range_rad_s),
             gyro_scale=self.gyro_scale_sigma * rng.standard_normal(3),
@@ -877,6 +972,15 @@ class SensorErrorModel:
             mag_soft_iron=np.eye(3) + 0.5 * (soft + soft.T),
             mag_noise_t=self.mag_noise_t,
             mag_quantization_t=self.mag_quantization_t,
+        )
+        # Drawn after all the others, so that those (and every record made before these
+        # fields existed) stay the same for a seed.
+        residual_hard_iron = self.mag_residual_hard_iron_sigma_t * rng.standard_normal(3)
+        residual_soft = self.mag_residual_soft_iron_sigma * rng.standard_normal((3, 3))
+        return dataclasses.replace(
+            errors,
+            mag_residual_hard_iron_t=residual_hard_iron,
+            mag_residual_soft_iron=np.eye(3) + 0.5 * (residual_soft + residual_soft.T),
         )
 
 
@@ -935,6 +1039,11 @@ class SensorErrors:
         Soft-iron distortion ``S`` (symmetric, near identity): raw = S true + hard iron.
     mag_noise_t : float
         Magnetometer white noise per sample, T.
+    mag_residual_hard_iron_t : ndarray, shape (3,)
+        Residual hard iron ``r`` left by the reported calibration, T: its output is
+        ``R true + r`` (body axes, after the correction).
+    mag_residual_soft_iron : ndarray, shape (3, 3)
+        Residual soft iron ``R`` left by the reported calibration (symmetric, near identity).
     """
 
     model: str = "ideal"
@@ -960,6 +1069,8 @@ class SensorErrors:
     mag_soft_iron: FloatArray = field(default_factory=_eye3)
     mag_noise_t: float = 0.0
     mag_quantization_t: float = 0.0
+    mag_residual_hard_iron_t: FloatArray = field(default_factory=_zeros3)
+    mag_residual_soft_iron: FloatArray = field(default_factory=_eye3)
 
     @property
     def gyro_matrix(self) -> FloatArray:
@@ -972,10 +1083,13 @@ class SensorErrors:
         return np.asarray(np.eye(3) + np.diag(self.accel_scale) + self.accel_misalignment)
 
     def calibration(self) -> Calibration:
-        """The calibration that removes the deterministic errors exactly.
+        """The exact calibration: it removes the deterministic errors exactly.
 
         ``Calibration.apply_*(raw)`` then returns the true signal plus the noise and the
-        Gauss-Markov / random-walk part of the bias (through ``M⁻¹``).
+        Gauss-Markov / random-walk part of the bias (through ``M⁻¹``); for the magnetometer
+        the true field at the sensor (local disturbance included) plus the noise. It is
+        ``exact_calibration`` in :meth:`to_dict`. A user's calibration is never this good:
+        see :meth:`reported_calibration`.
         """
         return Calibration(
             gyro_bias_rad_s=self.gyro_bias_rad_s.copy(),
@@ -986,25 +1100,50 @@ class SensorErrors:
             mag_soft_iron=_inv(self.mag_soft_iron),
         )
 
+    def reported_calibration(self) -> Calibration:
+        """The calibration the simulation reports: the exact one with the magnetometer residuals.
+
+        What a good but imperfect magnetometer calibration leaves: ``apply_mag(raw)`` returns
+        ``R @ true + r`` plus the noise through the correction (``R`` =
+        ``mag_residual_soft_iron``, ``r`` = ``mag_residual_hard_iron_t``), so its
+        ``mag_soft_iron`` is ``R S⁻¹`` and its ``mag_hard_iron_t`` is ``h - S R⁻¹ r``. The
+        gyro and accelerometer sections are those of :meth:`calibration` (no residual is
+        modelled there). It is ``calibration`` in :meth:`to_dict` and the file
+        ``inalign simulate --calibration-out`` writes; without residuals (the ``ideal``
+        preset) it equals :meth:`calibration`.
+        """
+        exact = self.calibration()
+        r_soft = self.mag_residual_soft_iron
+        # R S⁻¹ (raw - h') = R true + r for raw = S true + h  <=>  h' = h - S R⁻¹ r
+        offset = self.mag_soft_iron @ np.linalg.solve(r_soft, self.mag_residual_hard_iron_t)
+        return dataclasses.replace(
+            exact,
+            mag_hard_iron_t=self.mag_hard_iron_t - offset,
+            mag_soft_iron=r_soft @ exact.mag_soft_iron,
+        )
+
     def to_dict(self) -> JsonDict:
         """JSON-serialisable form (lists and floats only), e.g. for ``inalign.truth``.
 
-        ``calibration`` holds the exact calibration in the YAML layout of
-        :class:`inalign_core.imu.Calibration`.
+        ``calibration`` holds the reported calibration (:meth:`reported_calibration`, with the
+        magnetometer residuals) and ``exact_calibration`` the exact one (:meth:`calibration`),
+        both in the YAML layout of :class:`inalign_core.imu.Calibration`.
         """
 
         def lst(a: npt.ArrayLike) -> list[Any]:
             out: list[Any] = np.asarray(a, dtype=np.float64).tolist()
             return out
 
-        cal = self.calibration()
         return {
             "model": self.model,
             "convention": (
                 "raw = error_matrix @ true + bias + gauss_markov(t) + random_walk(t) + white "
                 "noise, then quantised; mag raw = soft_iron_distortion @ true + hard_iron + "
-                "noise; calibration: true = matrix @ (raw - bias), "
-                "true mag = soft_iron @ (raw - hard_iron)"
+                "noise, true mag = the field at the sensor (Earth field + local disturbance); "
+                "a calibration gives matrix @ (raw - bias), and soft_iron @ (raw - hard_iron) "
+                "for the mag; exact_calibration: the true signals; calibration (the reported "
+                "one, what a user's calibration file would hold): gyro and accel exact, mag "
+                "residual_soft_iron @ true mag + residual_hard_iron"
             ),
             "gyro": {
                 "bias_rad_s": lst(self.gyro_bias_rad_s),
@@ -1035,18 +1174,11 @@ class SensorErrors:
                 "soft_iron_distortion": lst(self.mag_soft_iron),
                 "noise_t": self.mag_noise_t,
                 "quantization_t": self.mag_quantization_t,
+                "residual_hard_iron_t": lst(self.mag_residual_hard_iron_t),
+                "residual_soft_iron": lst(self.mag_residual_soft_iron),
             },
-            "calibration": {
-                "gyro": {"bias_rad_s": lst(cal.gyro_bias_rad_s), "matrix": lst(cal.gyro_matrix)},
-                "accel": {
-                    "bias_m_s2": lst(cal.accel_bias_m_s2),
-                    "matrix": lst(cal.accel_matrix),
-                },
-                "mag": {
-                    "hard_iron_t": lst(cal.mag_hard_iron_t),
-                    "soft_iron": lst(cal.mag_soft_iron),
-                },
-            },
+            "calibration": self.reported_calibration().to_dict(),
+            "exact_calibration": self.calibration().to_dict(),
         }
 
 
@@ -1066,7 +1198,8 @@ class Simulation:
     gyro_rad_s, accel_m_s2, mag_t : ndarray, shape (N, 3)
         Measured angular rate (rad/s), specific force (m/s²) and magnetic field (T), FLU.
     truth : Truth
-        True state and error-free signals at the same samples.
+        True state and error-free signals at the same samples (the magnetic field with the
+        local disturbance: the field at the sensor).
     gyro_bias_rad_s, accel_bias_m_s2 : ndarray, shape (N, 3)
         True additive bias at each sample (turn-on plus Gauss-Markov).
     sensor_errors : SensorErrors
@@ -1098,7 +1231,10 @@ class Simulation:
 
         Keys: ``generator``, ``scenario`` (all fields), ``seed``, ``t0_s``, ``rate_hz``,
         ``lat_deg``, ``lon_deg``, ``height_m``, ``initial_q_enu_flu``, ``swing_period_s``,
-        ``rest_windows`` (stamp pairs), ``magnetic_field`` and ``sensor_errors``.
+        ``rest_windows`` (stamp pairs), ``magnetic_field`` (the true Earth field: its
+        declination is the true one, which a filter need not be told; and the local
+        disturbance's parameters) and ``sensor_errors`` (:meth:`SensorErrors.to_dict`:
+        ``calibration`` the reported calibration, ``exact_calibration`` the exact one).
         """
         sc = self.scenario
         inc = sc.inclination_rad
@@ -1115,10 +1251,17 @@ class Simulation:
             "swing_period_s": sc.swing_period_s,
             "rest_windows": [[a, b] for a, b in self.rest_windows],
             "magnetic_field": {
+                "note": (
+                    "the true Earth field the data were made with: a filter told another "
+                    "declination (e.g. 0) errs in heading by the difference; the field at the "
+                    "sensor (truth mag) adds the local disturbance, a Gauss-Markov ENU vector"
+                ),
                 "strength_t": sc.field_t,
                 "inclination_deg": inc / _DEG,
-                "declination_deg": sc.declination_deg,
-                "enu_t": sc.field_enu_t.tolist(),
+                "true_declination_deg": sc.declination_deg,
+                "earth_enu_t": sc.field_enu_t.tolist(),
+                "disturbance_sigma_t": sc.mag_disturbance_sigma_t,
+                "disturbance_tau_s": sc.mag_disturbance_tau_s,
             },
             "sensor_errors": self.errors,
         }
@@ -1215,7 +1358,8 @@ def iter_simulation(
     seed : int or numpy Generator
         Source of all randomness; the same seed gives the same record for any chunking.
     ideal : bool
-        If true, no sensor errors at all whatever ``imu`` says.
+        If true, no sensor errors at all whatever ``imu`` says (the scenario's local field
+        disturbance stays: it is the field an ideal magnetometer measures).
     chunk_samples : int
         Samples per chunk (the last may be shorter).
 
@@ -1226,16 +1370,17 @@ def iter_simulation(
     """
     if chunk_samples < 1:
         raise SimulationError(f"chunk_samples must be >= 1, got {chunk_samples}")
+    # Streams: 0 turn-on errors, 1/2 gyro/accel Gauss-Markov, 3/4/5 gyro/accel/mag white
+    # noise, 6/7 gyro/accel random walk, 8 the local field disturbance. A stream added at the
+    # end leaves the others as they were (spawned children depend on their index only).
     if isinstance(seed, np.random.Generator):
-        streams = seed.spawn(8)
+        streams = seed.spawn(9)
         seed_value: int | None = None
     else:
-        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(8)]
+        streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(9)]
         seed_value = int(seed)
     errors = _resolve_errors(imu, ideal, streams[0])
     dt = 1.0 / scenario.rate_hz
-    # Streams: 0 turn-on errors, 1/2 gyro/accel Gauss-Markov, 3/4/5 gyro/accel/mag white
-    # noise, 6/7 gyro/accel random walk.
     gyro_bias_process = _BiasProcess(
         errors.gyro_gm_initial_rad_s,
         errors.gyro_bias_instability_rad_s,
@@ -1254,6 +1399,19 @@ def iter_simulation(
         streams[2],
         streams[7],
     )
+    # The disturbance is a Gauss-Markov vector like a bias (no random walk): the same exact
+    # recursion, carried over from chunk to chunk.
+    disturbance_sigma = scenario.mag_disturbance_sigma_t
+    disturbance_process = _BiasProcess(
+        disturbance_sigma * streams[8].standard_normal(3),  # stationary start
+        disturbance_sigma,
+        scenario.mag_disturbance_tau_s,
+        0.0,
+        dt,
+        streams[8],
+        streams[8],
+    )
+    field_enu_t = scenario.field_enu_t
     gyro_sigma = errors.gyro_arw_rad_sqrt_s * math.sqrt(scenario.rate_hz)
     accel_sigma = errors.accel_vrw_m_s_sqrt_s * math.sqrt(scenario.rate_hz)
     windows = [(scenario.t0_s + a, scenario.t0_s + b) for a, b in scenario.rest_windows_s()]
@@ -1267,6 +1425,13 @@ def iter_simulation(
         n = min(chunk_samples, n_total - k0)
         time_s = np.arange(k0, k0 + n, dtype=np.float64) / scenario.rate_hz
         truth = exact_imu(scenario, time_s)
+        disturbance = disturbance_process.next(n)
+        if disturbance_sigma > 0.0:
+            truth = dataclasses.replace(
+                truth,
+                mag_t=quat_rotate(quat_conjugate(truth.q_enu_flu), field_enu_t + disturbance),
+                mag_disturbance_enu_t=disturbance,
+            )
         gyro_bias = errors.gyro_bias_rad_s + gyro_bias_process.next(n)
         accel_bias = errors.accel_bias_m_s2 + accel_bias_process.next(n)
         gyro = truth.gyro_rad_s @ m_gyro.T + gyro_bias + white(gyro_sigma, streams[3], n)

@@ -11,6 +11,8 @@ import pytest
 from scipy import special
 
 from inalign_core import earth
+from inalign_core.coarse import coarse_alignment
+from inalign_core.imu import Calibration
 from inalign_core.rotation import (
     quat_conjugate,
     quat_multiply,
@@ -19,6 +21,7 @@ from inalign_core.rotation import (
 )
 from inalign_core.simulate import (
     SCENARIOS,
+    SENSOR_MODELS,
     Scenario,
     SensorErrorModel,
     SensorErrors,
@@ -31,8 +34,14 @@ from inalign_core.simulate import (
 from inalign_core.types import FloatArray
 
 DEG = math.pi / 180.0
-MOVING = ["pendulum", "static-pendulum", "turns", "stop-and-go", "tumble", "six-position"]
-WITH_REST = ["static", "static-pendulum", "turns", "stop-and-go", "tumble", "six-position"]
+MOVING = [
+    *("pendulum", "static-pendulum", "turns", "stop-and-go", "stop-turn-go", "tumble"),
+    "six-position",
+]
+WITH_REST = [
+    *("static", "static-pendulum", "turns", "stop-and-go", "stop-turn-go", "tumble"),
+    "six-position",
+]
 
 
 def _unit(v: FloatArray) -> FloatArray:
@@ -257,6 +266,59 @@ def test_stop_and_go_stops_are_one_drive_length_apart() -> None:
     np.testing.assert_allclose(np.linalg.norm(np.diff(stops, axis=0), axis=1), 2.0, rtol=1e-9)
 
 
+def test_stop_turn_go_drives_the_pattern_stops_and_turns_left() -> None:
+    sc = SCENARIOS["stop-turn-go"]()
+    sim = simulate(sc, ideal=True)
+    windows = sim.rest_windows
+    # The initial rest, then two stops per cycle: 24 cycles in the default 10 minutes.
+    assert windows[0] == (sc.t0_s, sc.t0_s + sc.rest_s)
+    assert len(windows) == 1 + 2 * 24
+    lengths = np.diff(np.array(windows[1:-1]), axis=1)[:, 0]
+    np.testing.assert_allclose(lengths, sc.stop_s, rtol=0.0, atol=1e-9)
+    assert windows[-1][1] == sim.stamps[-1]  # it ends at rest
+    first = [int(np.searchsorted(sim.stamps, w[0])) for w in windows]
+    pos = sim.truth.pos_enu_m[first]
+    yaw = np.unwrap(quat_to_euler(sim.truth.q_enu_flu)[:, 2])[first]
+    # Between consecutive rests the unit either drove forward (no turn) or turned left in
+    # place, by turns: drives of 2, 3, 4, 3, 4, 3, 2, 3 m and quarter turns.
+    step = np.linalg.norm(np.diff(pos, axis=0), axis=1)
+    turn = np.diff(yaw)
+    drives = np.resize([2.0, 3.0, 4.0, 3.0, 4.0, 3.0, 2.0, 3.0], 24)
+    np.testing.assert_allclose(step[0::2], drives, rtol=1e-12)
+    np.testing.assert_allclose(step[1::2], 0.0, atol=1e-12)
+    # A drive does not turn the unit: its yaw in the local frame changes only by the
+    # meridian convergence, -Δλ sin φ (a few 1e-7 rad over metres).
+    lon, lat = sim.truth.lon_rad[first], sim.truth.lat_rad[first]
+    convergence = -np.diff(lon)[0::2] * np.sin(lat[:-1:2])
+    np.testing.assert_allclose(turn[0::2], convergence, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(turn[1::2], 90.0 * DEG, rtol=0.0, atol=1e-12)
+    # Each drive goes along the heading it had at its start (positions are in the start's
+    # tangent frame, yaw in the local frame: they differ by the convergence, < 1e-6 rad).
+    heading = np.stack([np.cos(yaw[0:-1:2]), np.sin(yaw[0:-1:2])], axis=-1)
+    np.testing.assert_allclose(_unit(np.diff(pos, axis=0)[0::2, :2]), heading, atol=1e-5)
+    # Eight legs close the path: halfway, 2 m behind the start (2 - 4 m along the first
+    # heading, 3 - 3 m across it); back at the start every 8 cycles, and at the end, having
+    # turned 24 quarter turns.
+    np.testing.assert_allclose(pos[8, :2], -2.0 * heading[0], atol=1e-5)
+    np.testing.assert_allclose(pos[[16, 32, 48]], 0.0, atol=1e-9)
+    np.testing.assert_allclose(sim.truth.pos_enu_m[-1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(yaw[-1] - yaw[0], 24 * 90.0 * DEG, atol=1e-9)
+
+
+def test_stop_turn_go_is_cut_at_its_duration_with_exact_rests() -> None:
+    sc = make_scenario("stop-turn-go", rest_s=10.0, duration_s=52.0, turn_deg=-45.0)
+    sim = simulate(sc, ideal=True)
+    assert sim.stamps.shape == (5200,)
+    # 10 s rest, drive 2 m (4 s), stop 5, turn (4 s), stop 5, drive 3 m (6 s), stop 5, turn,
+    # stop 5, drive 4 m (8 s, cut at 52 s after 4 s of it).
+    starts = [w[0] - sc.t0_s for w in sim.rest_windows]
+    np.testing.assert_allclose(starts, [0.0, 14.0, 23.0, 34.0, 43.0], atol=1e-9)
+    yaw = np.unwrap(quat_to_euler(sim.truth.q_enu_flu)[:, 2])
+    # Two right turns (and the meridian convergence of the 6 m from the start, < 1e-6 rad).
+    np.testing.assert_allclose(yaw[-1] - yaw[0], -90.0 * DEG, rtol=0.0, atol=1e-5)
+    assert np.linalg.norm(sim.truth.vel_enu_m_s[-1]) > 0.5  # cut in the middle of a drive
+
+
 def test_magnetometer_reads_the_dipole_field_in_body_axes() -> None:
     # Level, x pointing north (yaw 90°), declination 10° east: body y points west.
     sc = make_scenario(
@@ -275,6 +337,113 @@ def test_magnetometer_reads_the_dipole_field_in_body_axes() -> None:
         [math.cos(inc) * math.cos(10 * DEG), -math.cos(inc) * math.sin(10 * DEG), -math.sin(inc)]
     )
     np.testing.assert_allclose(sim.mag_t, np.broadcast_to(expected, sim.mag_t.shape), atol=1e-18)
+
+
+def test_metadata_declination_is_the_true_one_a_filter_told_zero_errs_by_it() -> None:
+    sc = make_scenario("static", duration_s=1.0, yaw_deg=20.0, declination_deg=7.5)
+    sim = simulate(sc, ideal=True)
+    field = json.loads(json.dumps(sim.metadata()))["magnetic_field"]
+    assert field["true_declination_deg"] == 7.5
+    np.testing.assert_array_equal(field["earth_enu_t"], sc.field_enu_t)
+    f, m = sim.accel_m_s2.mean(axis=0), sim.mag_t.mean(axis=0)
+    true_yaw = float(quat_to_euler(sim.truth.q_enu_flu[0])[2])
+    told = coarse_alignment(f, m, declination_rad=math.radians(field["true_declination_deg"]))
+    told_zero = coarse_alignment(f, m, declination_rad=0.0)
+    assert float(told.yaw_rad) == pytest.approx(true_yaw, abs=1e-12)
+    # Magnetic north taken for true north: the ENU yaw is too large by the east declination.
+    assert float(told_zero.yaw_rad) - true_yaw == pytest.approx(7.5 * DEG, abs=1e-12)
+
+
+# --- local field disturbance -----------------------------------------------------------------
+
+
+def _disturbed(name: str = "static", **fields: float) -> Scenario:
+    return make_scenario(name, mag_disturbance_sigma_t=1e-6, mag_disturbance_tau_s=5.0, **fields)
+
+
+def test_field_disturbance_has_its_sigma_and_correlation_time() -> None:
+    sigma, tau = 1e-6, 5.0
+    sc = _disturbed(duration_s=4000.0, rate_hz=10.0)
+    d = simulate(sc, ideal=True, seed=1).truth.mag_disturbance_enu_t
+    np.testing.assert_allclose(d.std(axis=0), sigma, rtol=0.1)
+    np.testing.assert_allclose(np.abs(d.mean(axis=0)), 0.0, atol=0.15 * sigma)
+    lag = int(tau * sc.rate_hz)
+    x = d - d.mean(axis=0)
+    rho = (x[:-lag] * x[lag:]).mean(axis=0) / (x * x).mean(axis=0)
+    np.testing.assert_allclose(rho, math.exp(-1.0), atol=0.1)
+    # Over ten correlation times it has forgotten where it was.
+    far = 10 * lag
+    rho_far = (x[:-far] * x[far:]).mean(axis=0) / (x * x).mean(axis=0)
+    np.testing.assert_allclose(rho_far, 0.0, atol=0.1)
+
+
+def test_truth_field_is_the_earth_field_plus_the_disturbance_in_enu() -> None:
+    sc = _disturbed("stop-turn-go", duration_s=200.0, rest_s=20.0)
+    sim = simulate(sc, _noise_free(SensorErrorModel.gx2()), seed=3)
+    q_b_n = quat_conjugate(sim.truth.q_enu_flu)
+    d = sim.truth.mag_disturbance_enu_t
+    np.testing.assert_allclose(
+        sim.truth.mag_t, quat_rotate(q_b_n, sc.field_enu_t + d), rtol=0.0, atol=1e-18
+    )
+    # exact_imu knows the Earth field only; the exact calibration recovers the field at the
+    # sensor, disturbance included.
+    earth_only = exact_imu(sc, np.arange(sc.n_samples) / sc.rate_hz)
+    np.testing.assert_array_equal(earth_only.mag_disturbance_enu_t, 0.0)
+    np.testing.assert_allclose(
+        sim.truth.mag_t - earth_only.mag_t, quat_rotate(q_b_n, d), rtol=0.0, atol=1e-18
+    )
+    calibrated = sim.sensor_errors.calibration().apply_mag(sim.mag_t)
+    np.testing.assert_allclose(calibrated, sim.truth.mag_t, rtol=0.0, atol=1e-18)
+    # It moves during the run, rests included (it is the place's field changing).
+    rest = _rest_mask(sim.stamps, sim.rest_windows[0])
+    assert np.ptp(d[rest], axis=0).min() > 0.1e-6
+
+
+def test_field_disturbance_is_the_same_for_any_chunking() -> None:
+    sc = _disturbed("stop-turn-go", duration_s=25.0, rest_s=5.0, rate_hz=50.0)
+    whole = simulate(sc, "gx2", seed=11)
+    for size in (1, 37, 777):
+        chunks = list(iter_simulation(sc, "gx2", seed=11, chunk_samples=size))
+        for name in ("mag_t", "gyro_rad_s"):
+            np.testing.assert_array_equal(
+                np.concatenate([getattr(ch, name) for ch in chunks]), getattr(whole, name)
+            )
+        for name in ("mag_t", "mag_disturbance_enu_t"):
+            np.testing.assert_array_equal(
+                np.concatenate([getattr(ch.truth, name) for ch in chunks]),
+                getattr(whole.truth, name),
+            )
+    assert np.ptp(whole.truth.mag_disturbance_enu_t, axis=0).min() > 0.0
+
+
+def test_field_disturbance_draws_from_its_own_stream() -> None:
+    # The same seed with and without a disturbance: the same unit, the same noise; only the
+    # field differs, by the disturbance seen through the soft iron.
+    model = dataclasses.replace(SensorErrorModel.gx2(), mag_quantization_t=0.0)
+    clean = make_scenario("static-pendulum", duration_s=30.0, rest_s=10.0)
+    a = simulate(clean, model, seed=21)
+    b = simulate(dataclasses.replace(clean, mag_disturbance_sigma_t=0.3e-6), model, seed=21)
+    assert a.errors == b.errors
+    for name in ("gyro_rad_s", "accel_m_s2", "gyro_bias_rad_s", "accel_bias_m_s2"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    d_body = quat_rotate(quat_conjugate(b.truth.q_enu_flu), b.truth.mag_disturbance_enu_t)
+    np.testing.assert_allclose(
+        b.mag_t - a.mag_t, d_body @ b.sensor_errors.mag_soft_iron.T, rtol=0.0, atol=1e-19
+    )
+    assert np.abs(d_body).max() > 0.1e-6
+    np.testing.assert_array_equal(a.truth.mag_disturbance_enu_t, 0.0)
+
+
+def test_stop_turn_go_is_indoors_other_scenarios_have_no_disturbance() -> None:
+    sim = simulate("stop-turn-go", "gx2", seed=0)
+    d = sim.truth.mag_disturbance_enu_t
+    # σ 0.3 µT over 60 s: ten minutes hold only about ten correlation times, so the
+    # spread of one run is σ only roughly.
+    assert 0.1e-6 < float(np.sqrt(np.mean(d**2))) < 0.6e-6
+    meta = sim.metadata()["magnetic_field"]
+    assert (meta["disturbance_sigma_t"], meta["disturbance_tau_s"]) == (0.3e-6, 60.0)
+    for name in ("static", "tumble", "six-position", "stop-and-go"):
+        assert SCENARIOS[name]().mag_disturbance_sigma_t == 0.0
 
 
 # --- sensor errors ---------------------------------------------------------------------------
@@ -399,7 +568,110 @@ def test_measurements_carry_the_reported_errors_with_the_stated_signs() -> None:
     np.testing.assert_allclose(gm[0], e.gyro_gm_initial_rad_s, rtol=1e-12)
 
 
-def test_calibration_from_reported_errors_recovers_the_true_signals() -> None:
+def _noise_free(model: SensorErrorModel) -> SensorErrorModel:
+    """The model without magnetometer noise and quantisation (exact comparisons)."""
+    return dataclasses.replace(model, mag_noise_t=0.0, mag_quantization_t=0.0)
+
+
+def test_reported_calibration_leaves_the_drawn_residual_hard_and_soft_iron() -> None:
+    # Independent route: the simulator's raw readings through the reported calibration
+    # must give R true + r, with R and r the drawn residuals, in every orientation.
+    sc = make_scenario("tumble", duration_s=40.0, rate_hz=50.0)
+    sim = simulate(sc, _noise_free(SensorErrorModel.gx2()), seed=2)
+    e = sim.sensor_errors
+    reported, exact = e.reported_calibration(), e.calibration()
+    corrected = reported.apply_mag(sim.mag_t)
+    expected = sim.truth.mag_t @ e.mag_residual_soft_iron.T + e.mag_residual_hard_iron_t
+    np.testing.assert_allclose(corrected, expected, rtol=0.0, atol=1e-18)
+    # The residuals are there (0.3 µT, 0.5 % σ), and the exact calibration has none.
+    assert 0.05e-6 < np.abs(corrected - sim.truth.mag_t).max() < 3e-6
+    np.testing.assert_allclose(exact.apply_mag(sim.mag_t), sim.truth.mag_t, atol=1e-18)
+    # Gyro and accelerometer: no residual, the exact sections.
+    for name in ("gyro_bias_rad_s", "gyro_matrix", "accel_bias_m_s2", "accel_matrix"):
+        np.testing.assert_array_equal(getattr(reported, name), getattr(exact, name))
+
+
+def test_reported_calibration_with_hard_iron_residual_only_is_off_by_that_offset() -> None:
+    model = dataclasses.replace(_noise_free(SensorErrorModel.gx2()), mag_residual_soft_iron_sigma=0)
+    sim = simulate(make_scenario("tumble", duration_s=20.0, rate_hz=50.0), model, seed=9)
+    r = sim.sensor_errors.mag_residual_hard_iron_t
+    offset = sim.sensor_errors.reported_calibration().apply_mag(sim.mag_t) - sim.truth.mag_t
+    np.testing.assert_allclose(offset, np.broadcast_to(r, offset.shape), rtol=0.0, atol=1e-18)
+    assert np.linalg.norm(r) > 0.05e-6
+
+
+@pytest.mark.parametrize(
+    ("preset", "hard_iron_t", "soft_iron"), [("gx2", 0.3e-6, 0.005), ("tactical", 0.1e-6, 0.001)]
+)
+def test_calibration_residuals_have_the_preset_sigmas(
+    preset: str, hard_iron_t: float, soft_iron: float
+) -> None:
+    model = SENSOR_MODELS[preset]()
+    draws = [model.draw(np.random.default_rng(seed)) for seed in range(300)]
+    r = np.array([e.mag_residual_hard_iron_t for e in draws])
+    soft = np.array([e.mag_residual_soft_iron for e in draws])
+    # 900 values each: the sample σ scatters by 1/sqrt(2 n) = 2.4 %, 8 % is 3.3 of that.
+    np.testing.assert_allclose(np.sqrt(np.mean(r**2)), hard_iron_t, rtol=0.08)
+    diagonal = soft[:, [0, 1, 2], [0, 1, 2]] - 1.0
+    np.testing.assert_allclose(np.sqrt(np.mean(diagonal**2)), soft_iron, rtol=0.08)
+    off = soft[:, [0, 0, 1], [1, 2, 2]]
+    np.testing.assert_allclose(np.sqrt(np.mean(off**2)), soft_iron / math.sqrt(2.0), rtol=0.08)
+    np.testing.assert_array_equal(soft, np.transpose(soft, (0, 2, 1)))
+
+
+def test_without_residuals_the_reported_calibration_is_the_exact_one() -> None:
+    model = dataclasses.replace(
+        SensorErrorModel.gx2(), mag_residual_hard_iron_sigma_t=0.0, mag_residual_soft_iron_sigma=0.0
+    )
+    e = model.draw(np.random.default_rng(4))
+    assert e.to_dict()["calibration"] == e.to_dict()["exact_calibration"]
+    ideal = simulate(make_scenario("static", duration_s=1.0), "ideal").errors
+    assert ideal["calibration"] == ideal["exact_calibration"] == Calibration().to_dict()
+
+
+def test_residual_sigmas_change_only_the_reported_calibration() -> None:
+    # The residuals are what the calibration leaves, not errors of the readings: with other
+    # residual sigmas a seed gives the same unit and the same record.
+    sc = make_scenario("tumble", duration_s=20.0, rate_hz=50.0)
+    gx2 = SensorErrorModel.gx2()
+    larger = dataclasses.replace(
+        gx2, mag_residual_hard_iron_sigma_t=2e-6, mag_residual_soft_iron_sigma=0.03
+    )
+    a, b = simulate(sc, gx2, seed=12), simulate(sc, larger, seed=12)
+    for name in ("gyro_rad_s", "accel_m_s2", "mag_t"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    ea, eb = a.errors, b.errors
+    for key in ("gyro", "accel", "exact_calibration"):
+        assert ea[key] == eb[key]
+    for key in ("hard_iron_t", "soft_iron_distortion", "noise_t"):
+        assert ea["mag"][key] == eb["mag"][key]
+    assert ea["calibration"]["gyro"] == eb["calibration"]["gyro"]
+    # The same normal draws, scaled by the sigmas.
+    np.testing.assert_allclose(
+        b.sensor_errors.mag_residual_hard_iron_t,
+        a.sensor_errors.mag_residual_hard_iron_t * (2e-6 / 0.3e-6),
+        rtol=1e-12,
+    )
+    assert ea["calibration"]["mag"] != eb["calibration"]["mag"]
+
+
+def test_truth_metadata_reports_the_reported_and_the_exact_calibration() -> None:
+    sim = simulate(make_scenario("static", duration_s=1.0), "gx2", seed=6)
+    errors = json.loads(json.dumps(sim.metadata(), allow_nan=False))["sensor_errors"]
+    reported = Calibration.from_dict(errors["calibration"])
+    exact = Calibration.from_dict(errors["exact_calibration"])
+    e = sim.sensor_errors
+    np.testing.assert_array_equal(
+        reported.mag_hard_iron_t, e.reported_calibration().mag_hard_iron_t
+    )
+    np.testing.assert_array_equal(reported.mag_soft_iron, e.reported_calibration().mag_soft_iron)
+    np.testing.assert_array_equal(exact.mag_hard_iron_t, e.mag_hard_iron_t)
+    np.testing.assert_allclose(exact.mag_soft_iron @ e.mag_soft_iron, np.eye(3), atol=1e-15)
+    np.testing.assert_array_equal(errors["mag"]["residual_hard_iron_t"], e.mag_residual_hard_iron_t)
+    assert not np.allclose(reported.mag_hard_iron_t, exact.mag_hard_iron_t, rtol=0.0, atol=1e-8)
+
+
+def test_exact_calibration_from_the_errors_recovers_the_true_signals() -> None:
     sc = make_scenario("tumble", duration_s=40.0, rate_hz=50.0)
     model = dataclasses.replace(
         SensorErrorModel.gx2(),
