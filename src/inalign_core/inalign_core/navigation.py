@@ -218,9 +218,14 @@ class NavConfig:
         is all a static detector can see before the attitude is known
     rest_accel_sigma_m_s2 : vibration allowed in that test, added to the white noise of
         the interval's mean reading, m/s²
-    rest_recovery_s : a rest whose aiding has been refused this long (by that test or by
-        the zero-velocity gate) gets the velocity (and tilt) covariance reset to take it: a
+    rest_recovery_s : a rest whose specific force passes that test but whose zero-velocity
+        update has been refused this long gets the velocity covariance reset to take it: a
         gate never locks a rest out for good
+    rest_tilt_recovery_s : a rest whose specific force has failed that test this long, with
+        a steady residual (the scatter of a constant, not the change of an acceleration),
+        gets the tilt and velocity covariance reset to take it: the tilt drifted beyond its
+        covariance. Longer than ``rest_recovery_s``: over a shorter stretch the smooth
+        acceleration of a drive the detector misses can look steady
     """
 
     filter_rate_hz: float = 100.0
@@ -246,11 +251,13 @@ class NavConfig:
     rest_check: bool = False
     rest_accel_sigma_m_s2: float = 0.02
     rest_recovery_s: float = 1.0
+    rest_tilt_recovery_s: float = 2.0
 
     def __post_init__(self) -> None:
         for name in (
             "rest_accel_sigma_m_s2",
             "rest_recovery_s",
+            "rest_tilt_recovery_s",
             "filter_rate_hz",
             "mag_rate_hz",
             "zupt_sigma_m_s",
@@ -455,6 +462,7 @@ class Navigator:
         p["rest_check"] = cfg.rest_check
         p["rest_accel_var"] = cfg.rest_accel_sigma_m_s2**2
         p["recovery_s"] = cfg.rest_recovery_s
+        p["tilt_recovery_s"] = cfg.rest_tilt_recovery_s
         p["zupt_var"] = cfg.zupt_sigma_m_s**2
         p["hold_var"] = cfg.position_hold_sigma_m**2
         p["zaru_floor_var"] = cfg.zaru_sigma_floor_rad_s**2

@@ -108,6 +108,12 @@ NAV_STATE = np.dtype(
         ("hold_lla", f8, 3),  # where the current rest began
         ("has_hold", np.bool_),
         ("refused_s", f8),  # how long the current rest has gone without its aiding
+        ("tilt_refused_s", f8),  # and without passing the test of its specific force
+        # the horizontal specific-force residuals of those refused epochs: count, sum, sum
+        # of squares (is what the test refuses steady, as a tilt error, or varying, as motion?)
+        ("refused_n", np.int64),
+        ("refused_sum", f8, 2),
+        ("refused_sum2", f8, 2),
         # the last epoch, whose covariance the outputs carry to the samples after it
         ("epoch_stamp", f8),
         ("epoch_dt", f8),  # the sample interval (the white gyro noise of the output rate)
@@ -149,7 +155,8 @@ NAV_PARAMS = np.dtype(
         ("keep_position", np.bool_),  # updates leave the position a consider state
         ("rest_check", np.bool_),  # test a rest's specific force before aiding it
         ("rest_accel_var", f8),  # added to the mean reading's noise in that test, (m/s²)²
-        ("recovery_s", f8),  # a rest refused this long gets its covariance reset
+        ("recovery_s", f8),  # a rest refused this long gets its velocity covariance reset
+        ("tilt_recovery_s", f8),  # its specific force refused, steady, this long: the tilt's
         ("zupt_var", f8),
         ("hold_var", f8),
         ("zaru_floor_var", f8),
@@ -454,13 +461,30 @@ def _epoch(
             variance = p["rest_accel_var"] + white / T_acc
             gravity_reaction_kernel(f_corr, C_now, g, variance, H3, R3, y3)
             at_rest = gate_outcome(P, H3, R3, y3, p["gate3"]) == ACCEPTED
-            if not at_rest:
+            if at_rest:
+                s["tilt_refused_s"] = 0.0
+                s["refused_n"] = 0
+            else:
                 s["rest_refused"] += 1
-        if not at_rest and s["refused_s"] + T >= p["recovery_s"]:
-            # The detector has said "rest" for too long while the specific force says
-            # otherwise: the tilt drifted beyond its covariance, which is reset to take it.
-            _recover(s, P, y3, g, True)
-            at_rest = True
+                s["refused_s"] = 0.0  # not a rest the velocity may be reset at
+                _note_refused(s, y3)
+                s["tilt_refused_s"] += T
+                if s["tilt_refused_s"] >= p["tilt_recovery_s"]:
+                    if _steady(s, variance):
+                        # The detector has said "rest" for long while the specific force,
+                        # steady, says otherwise: the tilt drifted beyond its covariance,
+                        # which is reset to take it.
+                        _recover(s, P, y3, g, True)
+                        at_rest = True
+                        s["tilt_refused_s"] = 0.0
+                        s["refused_n"] = 0
+                    else:
+                        # A varying residual is an acceleration the detector could not
+                        # see (a slow drive): no rest. Only a steady stretch from this
+                        # epoch on may be taken for a tilt.
+                        s["tilt_refused_s"] = T
+                        s["refused_n"] = 0
+                        _note_refused(s, y3)
         aided = False
         if at_rest and p["zaru"] and T_acc > 0.0:
             # First after the prediction: its noise is the gyro noise that drove the
@@ -480,8 +504,8 @@ def _epoch(
             ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
             aided = s["accepted"][ZUPT] > before
             if ok and not aided and s["refused_s"] + T >= p["recovery_s"]:
-                # Its gate has refused this rest for too long: the velocity drifted beyond
-                # its covariance, which is reset to take it.
+                # Its gate has refused this rest, whose specific force is gravity's, for too
+                # long: the velocity drifted beyond its covariance, which is reset to take it.
                 _recover(s, P, y3, g, False)
                 ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
                 aided = s["accepted"][ZUPT] > before
@@ -490,9 +514,12 @@ def _epoch(
             _local_offset(sd["lla"], s["hold_lla"], offset)
             position_hold_kernel(offset, p["hold_var"], H3, R3, y3)
             ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], POSITION_HOLD)
-        s["refused_s"] = 0.0 if aided or not p["zupt"] else s["refused_s"] + T
+        if at_rest:
+            s["refused_s"] = 0.0 if aided or not p["zupt"] else s["refused_s"] + T
     else:
         s["refused_s"] = 0.0
+        s["tilt_refused_s"] = 0.0
+        s["refused_n"] = 0
     if ok and use_mag:
         H1 = np.zeros((1, n))
         R1 = np.zeros((1, 1))
@@ -586,6 +613,37 @@ def _recover(s: np.void, P: FloatArray, y: FloatArray, gravity: float, tilt: boo
         for j in range(i + 1, n):
             P[j, i] = P[i, j]
     s["recoveries"] += 1
+
+
+@kernel
+def _note_refused(s: np.void, y: FloatArray) -> None:
+    """Add a refused epoch's specific-force residual (ENU, m/s²) to the stretch's sums."""
+    if s["refused_n"] == 0:
+        for i in range(2):
+            s["refused_sum"][i] = 0.0
+            s["refused_sum2"][i] = 0.0
+    s["refused_n"] += 1
+    for i in range(2):
+        s["refused_sum"][i] += y[i]
+        s["refused_sum2"][i] += y[i] * y[i]
+
+
+@kernel
+def _steady(s: np.void, variance: float) -> bool:
+    """Whether the refused stretch's horizontal residuals scatter about their mean no more
+    than their noise (``variance`` per component, (m/s²)²) allows: the sum of squared
+    deviations, chi-square with 2(n-1) degrees of freedom for a constant residual, within
+    its mean plus five standard deviations. A tilt error is constant over a rest; the
+    acceleration of a drive is not."""
+    n = int(s["refused_n"])
+    if n < 2:
+        return False
+    scatter = 0.0
+    for i in range(2):
+        total = s["refused_sum"][i]
+        scatter += s["refused_sum2"][i] - total * total / n
+    dof = 2.0 * (n - 1)
+    return bool(scatter / variance <= dof + 5.0 * math.sqrt(2.0 * dof))
 
 
 @kernel

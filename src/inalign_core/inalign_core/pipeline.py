@@ -59,6 +59,7 @@ class NavSessionConfig:
     mag_heading_bias_sigma_rad: float = math.radians(2.0)
     mag_heading_bias_tau_s: float = 600.0
     rest_recovery_s: float = 1.0
+    rest_tilt_recovery_s: float = 2.0
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -75,6 +76,7 @@ class NavSessionConfig:
             rest_check=True,
             keep_position=True,
             rest_recovery_s=self.rest_recovery_s,
+            rest_tilt_recovery_s=self.rest_tilt_recovery_s,
             mag_bias_sigma_rad=self.mag_heading_bias_sigma_rad,
             mag_bias_tau_s=self.mag_heading_bias_tau_s,
             mag_heading=aided and self.use_mag,

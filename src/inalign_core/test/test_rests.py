@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -14,7 +15,7 @@ from inalign_core.alignment import Aligner, AlignerConfig, AlignmentResult
 from inalign_core.imu import NoiseModel
 from inalign_core.navigation import NavOutput
 from inalign_core.pipeline import NavigationSession, NavSessionConfig
-from inalign_core.rotation import euler_to_quat, quat_to_euler
+from inalign_core.rotation import euler_to_quat, quat_multiply, quat_to_euler
 from inalign_core.simulate import Simulation, make_scenario, simulate
 from inalign_core.types import FloatArray
 
@@ -55,49 +56,105 @@ class Run:
         return np.asarray(along - along[0])
 
 
-def navigate(scenario: str, use_mag: bool, seed: int, duration_s: float) -> Run:
-    sc = make_scenario(scenario, duration_s=duration_s)
+UNTOLD_DECLINATION_DEG = 2.0
+"""The true declination of the simulated field; the filters are told 0."""
+
+
+@functools.cache
+def navigate(scenario: str, use_mag: bool, seed: int, duration_s: float, mode: str = "full") -> Run:
+    """A record as a user meets it: the calibration the magnetometer calibration reported
+    (residual hard and soft iron), a declination the filter is not told, and (stop-turn-go)
+    an indoor field disturbance."""
+    sc = make_scenario(scenario, duration_s=duration_s, declination_deg=UNTOLD_DECLINATION_DEG)
     sim = simulate(sc, imu="gx2", seed=seed)
     noise = NoiseModel.gx2()
-    calibration = sim.sensor_errors.calibration()
+    calibration = sim.sensor_errors.reported_calibration()
     site = {"lat_rad": math.radians(sc.lat_deg), "h_m": sc.height_m, "use_mag": use_mag}
-    aligner = Aligner(AlignerConfig(**site), noise, calibration)  # type: ignore[arg-type]
+    aligner = Aligner(AlignerConfig(mode=mode, **site), noise, calibration)  # type: ignore[arg-type]
     result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
     assert result is not None and result.aligned, result
     session = NavigationSession(
         result,
         noise,
         calibration,
-        NavSessionConfig(**site),  # type: ignore[arg-type]
+        NavSessionConfig(mode=mode, **site),  # type: ignore[arg-type]
     )
     t, w, f, m = aligner.leftover()
     out = session.process(t, w, f, m if use_mag else None)
     return Run(sim, result, session, out)
 
 
-@pytest.mark.parametrize("use_mag", [True, False])
-def test_every_rest_after_motion_brings_the_speed_back(use_mag: bool) -> None:
-    run = navigate("stop-and-go", use_mag, seed=3, duration_s=120.0)
+def _rest_ends(run: Run) -> list[int]:
+    """Output index at the end of each rest of 2 s or more after the navigation's start."""
     start = float(run.sim.stamps[0])
-    speed = np.linalg.norm(run.out.vel_enu_m_s, axis=1)
-    rests = [
-        (start + a, start + b)
+    ends = [
+        start + b
         for a, b in run.sim.scenario.rest_windows_s()
         if start + a > run.out.stamp_s[0] and b - a >= 2.0
     ]
-    assert len(rests) >= 9
-    at_end = []
-    for _, end in rests:
-        k = int(np.searchsorted(run.out.stamp_s, end)) - 1
-        at_end.append(float(speed[k]))
-    assert max(at_end) <= 0.05, at_end
-    # Eight moves of 2 m: the horizontal error is a few per cent of the way, not its
-    # double (each rest used to turn the next move into a tilt).
-    k8 = int(np.searchsorted(run.out.stamp_s, rests[7][1])) - 1
-    distance = run.distance_m()[k8]
-    assert distance == pytest.approx(16.0, rel=0.01)
-    assert run.horizontal_error_m()[k8] <= 0.05 * distance
+    return [int(np.searchsorted(run.out.stamp_s, end)) - 1 for end in ends]
+
+
+@pytest.mark.parametrize("use_mag", [True, False])
+def test_every_rest_of_ten_minutes_of_stop_turn_go_brings_the_speed_back(use_mag: bool) -> None:
+    # Ten minutes of drives of 2-4 m, each followed by a 5 s stop, a quarter turn to the
+    # left and another stop: 48 rests after the 120 s alignment.
+    run = navigate("stop-turn-go", use_mag, seed=3, duration_s=600.0)
+    ends = _rest_ends(run)
+    assert len(ends) == 48
+    speed = np.linalg.norm(run.out.vel_enu_m_s[ends], axis=1)
+    assert speed.max() <= 0.05, speed
+    # After 8 moves (24 m): a few per cent of the way, not the tens of per cent that came
+    # from taking a drive the detector missed for a rest.
+    error = run.horizontal_error_m()[ends]
+    distance = run.distance_m()[ends]
+    assert distance[15] == pytest.approx(24.0, rel=0.01)
+    assert error[15] <= 0.05 * distance[15]
+    # The last round like the first: the error does not grow with the rests behind it.
+    assert error[-1] <= 0.05 * distance[-1]
     assert run.session.navigator.stats.rest_refused > 0  # the drives' false rests were caught
+
+
+@pytest.mark.parametrize("mode", ["coarse", "paper"])
+@pytest.mark.parametrize("use_mag", [True, False])
+def test_full_mode_beats_navigation_without_aiding(mode: str, use_mag: bool) -> None:
+    # Paper and coarse modes do not aid after the alignment: the simplest baseline. Over
+    # the first 8 moves full mode must do far better, and without aiding the speed at the
+    # rests grows.
+    full = navigate("stop-turn-go", use_mag, seed=3, duration_s=600.0)
+    free = navigate("stop-turn-go", use_mag, seed=3, duration_s=280.0, mode=mode)
+    ends = _rest_ends(free)
+    assert len(ends) == 16
+    free_speed = np.linalg.norm(free.out.vel_enu_m_s[ends], axis=1)
+    assert free_speed[-1] > free_speed[0] > 0.05
+    full_error = full.horizontal_error_m()[_rest_ends(full)[15]]
+    assert 10.0 * full_error < free.horizontal_error_m()[ends[15]]
+    assert not free.session.navigator.accepted  # no aiding at all
+
+
+@pytest.mark.parametrize("mode", ["coarse", "paper", "full"])
+@pytest.mark.parametrize("use_mag", [True, False])
+def test_the_heading_of_a_real_magnetometer_is_within_its_sigma(mode: str, use_mag: bool) -> None:
+    # The declination the filter is not told, the residual iron and the indoor disturbance
+    # are in the magnetic reference's own error: the heading sigma covers them. Without
+    # the magnetometer the heading is the chosen one.
+    run = navigate("stop-turn-go", use_mag, seed=3, duration_s=280.0, mode=mode)
+    result = run.result
+    assert result.q_enu_flu is not None and result.attitude_cov_rad2 is not None
+    assert result.window_end_s is not None
+    k = int(np.searchsorted(run.sim.stamps, result.window_end_s))
+    yaw = quat_to_euler(result.q_enu_flu)[2]
+    sigma = math.sqrt(result.attitude_cov_rad2[2, 2])
+    if use_mag:
+        assert result.heading_reference == "magnetic"
+        error = math.remainder(yaw - quat_to_euler(run.sim.truth.q_enu_flu[k])[2], math.tau)
+        assert abs(error) <= 3.0 * sigma
+        assert sigma >= math.radians(1.0)  # the 2 deg reference error is not averaged away
+    else:
+        assert result.heading_reference == "none"
+        # The frame (initial_yaw_deg, default 0), moved only by the gyro drift over the
+        # window in paper mode (which does not estimate the vertical gyro bias).
+        assert abs(yaw) <= 3.0 * sigma + 1e-6
 
 
 def _at_rest(stamp: float, velocity: FloatArray, velocity_var: float) -> nav.Navigator:
@@ -119,16 +176,19 @@ def _at_rest(stamp: float, velocity: FloatArray, velocity_var: float) -> nav.Nav
     return nav.Navigator(initial, noise, config)
 
 
-def _readings(q: FloatArray, n: int, accel_enu: FloatArray | None = None) -> tuple[FloatArray, ...]:
-    """Ideal readings of a unit at attitude q (at 45 deg north), optionally accelerating."""
+def _readings(
+    q: FloatArray, n: int, accel_enu: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
+    """Ideal readings of a unit at attitude q (at 45 deg north), optionally accelerating
+    (``accel_enu`` of shape (3,) or (n, 3), m/s²)."""
     from inalign_core.rotation import quat_to_dcm
 
     C = quat_to_dcm(q)
     lat = math.radians(45.0)
-    f_n = np.array([0.0, 0.0, float(earth.gravity(lat, 0.0))])
+    f_n = np.zeros((n, 3)) + np.array([0.0, 0.0, float(earth.gravity(lat, 0.0))])
     f_n = f_n + (accel_enu if accel_enu is not None else 0.0)
     gyro = np.tile(C.T @ earth.earth_rate_enu(lat), (n, 1))
-    return gyro, np.tile(C.T @ f_n, (n, 1))
+    return gyro, f_n @ C
 
 
 def test_a_rest_the_gate_refuses_is_recovered_and_counted() -> None:
@@ -147,19 +207,45 @@ def test_a_rest_the_gate_refuses_is_recovered_and_counted() -> None:
     assert speed[-1] < 0.01
 
 
-def test_a_slow_acceleration_the_detector_misses_is_not_taken_for_rest() -> None:
-    # 0.2 m/s^2 east: |f| changes by 0.2 mg, which no static detector can see; the flags
-    # say rest. The specific force does not: no zero-velocity update, the velocity follows
-    # the acceleration (until a recovery would take the rest as lasting).
+def test_a_drive_the_detector_misses_is_not_taken_for_rest() -> None:
+    # 3 m east in 6 s, the smooth profile of the simulator's drives (peak 0.6 m/s^2), then
+    # 2 s still, with the flags saying rest throughout: |f| changes by 2 mg at most, which
+    # a static detector's window can miss. The specific force says otherwise, and its
+    # residual changes as no tilt error does: no recovery takes the drive for a rest. (Its
+    # first and last half second, below 0.2 m/s^2, pass the test of a single epoch: they
+    # are aided, which costs a few per cent of the way and some horizontal bias.)
     navigator = _at_rest(0.0, np.zeros(3), 1e-4)
-    n = 80
-    t = np.arange(n) * 0.01
-    accel_enu = np.array([0.2, 0.0, 0.0])
-    gyro, accel = _readings(navigator.q_enu_flu, n, accel_enu)
-    out = navigator.process(t, gyro, accel, None, np.ones(n, bool))
-    assert navigator.stats.rest_refused >= 70
-    assert "zupt" not in navigator.accepted
-    np.testing.assert_allclose(out.vel_enu_m_s[-1], accel_enu * t[-1], atol=2e-3)
+    t = np.arange(801) * 0.01
+    u = np.clip(t / 6.0, 0.0, 1.0)
+    accel = np.zeros((t.size, 3))
+    accel[:, 0] = 3.0 / 36.0 * 420.0 * u**2 * (1.0 - u) ** 2 * (1.0 - 2.0 * u)  # 3 m * S''
+    gyro, f = _readings(navigator.q_enu_flu, t.size, accel)
+    out = navigator.process(t, gyro, f, None, np.ones(t.size, bool))
+    assert navigator.stats.recoveries == 0
+    assert navigator.stats.rest_refused >= 400  # of the drive's 600 epochs
+    speed = np.linalg.norm(out.vel_enu_m_s, axis=1)
+    true_speed = 3.0 / 6.0 * 140.0 * u**3 * (1.0 - u) ** 3
+    middle = (t > 1.0) & (t < 4.0)
+    assert np.all(speed[middle] >= 0.7 * true_speed[middle])  # followed, never zeroed
+    assert out.pos_enu_m[-1, 0] == pytest.approx(3.0, rel=0.05)
+    assert speed[-1] < 0.01 and navigator.accepted["zupt"] > 0
+
+
+def test_a_steady_tilt_the_gate_refuses_is_recovered_and_counted() -> None:
+    # The attitude 3 deg off in roll with a covariance that claims 0.3 deg: the specific
+    # force fails its test at every epoch of the rest, by a residual that does not change.
+    # After rest_tilt_recovery_s (2 s) the tilt and velocity covariances are reset and the
+    # rest is aided.
+    navigator = _at_rest(0.0, np.zeros(3), 1e-4)
+    truth = quat_multiply(euler_to_quat(math.radians(3.0), 0.0, 0.0), navigator.q_enu_flu)
+    t = np.arange(401) * 0.01
+    gyro, f = _readings(truth, t.size)
+    out = navigator.process(t, gyro, f, None, np.ones(t.size, bool))
+    speed = np.linalg.norm(out.vel_enu_m_s, axis=1)
+    assert speed[150] > 0.5  # refused, not aided: the tilt's g sin(3 deg) for 1.5 s
+    assert navigator.stats.recoveries == 1
+    assert navigator.stats.rest_refused >= 190
+    assert speed[-1] < 0.01
 
 
 @pytest.mark.parametrize("gap_s", [36.0, 3.0 * 3600.0])

@@ -65,4 +65,5 @@ strapdown_node:
     publish_tf: true  # broadcast odom_frame_id -> base_frame_id on /tf with each odometry/ins pose (tf2_ros)
     buffer_s: 10.0  # IMU samples kept while waiting for a result, s
     moving_filter_rate_hz: 10.0  # covariance propagation rate while moving (filter_rate_hz applies at rest), Hz
-    rest_recovery_s: 1.0  # a rest refused its aiding this long gets the covariance reset to take it, s
+    rest_recovery_s: 1.0  # a rest whose velocity update is refused this long gets the velocity reset, s
+    rest_tilt_recovery_s: 2.0  # a rest whose specific force is refused, steadily, this long gets the tilt reset, s

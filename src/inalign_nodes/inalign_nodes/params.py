@@ -232,7 +232,14 @@ STRAPDOWN_PARAMS = (
     ParamSpec(
         "rest_recovery_s",
         1.0,
-        "a rest refused its aiding this long gets the covariance reset to take it, s",
+        "a rest whose velocity update is refused this long gets the velocity reset, s",
+        0.01,
+        3600.0,
+    ),
+    ParamSpec(
+        "rest_tilt_recovery_s",
+        2.0,
+        "a rest whose specific force is refused, steadily, this long gets the tilt reset, s",
         0.01,
         3600.0,
     ),
@@ -496,4 +503,5 @@ def nav_session_config(values: Mapping[str, Any]) -> NavSessionConfig:
         mag_heading_bias_sigma_rad=math.radians(values["mag_heading_bias_sigma_deg"]),
         mag_heading_bias_tau_s=values["mag_heading_bias_tau_s"],
         rest_recovery_s=values["rest_recovery_s"],
+        rest_tilt_recovery_s=values["rest_tilt_recovery_s"],
     )
