@@ -9,7 +9,14 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 INSTALL = REPO_ROOT / "ros2_ws" / "install"
-SHARED = REPO_ROOT.parent / "shared"
+DATA_ENV = "INALIGN_DATA_DIR"
+"""Environment variable naming the directory of the shared recordings (``real/broad``...)."""
+
+
+def data_dir() -> Path:
+    """The shared recordings: ``$INALIGN_DATA_DIR``, else ``../shared/data`` beside the
+    checkout (development checkouts have it)."""
+    return Path(os.environ.get(DATA_ENV) or REPO_ROOT.parent / "shared" / "data")
 
 
 def executable(package: str, name: str) -> Path:
@@ -21,10 +28,11 @@ def executable(package: str, name: str) -> Path:
 
 
 def shared_data(*parts: str) -> Path:
-    """A file under ../shared/data, or skip the test where the project has no ../shared."""
-    path = SHARED.joinpath("data", *parts)
+    """A file of the shared recordings (:func:`data_dir`), or skip the test where they are
+    absent, naming the path looked at and how to point elsewhere."""
+    path = data_dir().joinpath(*parts)
     if not path.exists():
-        pytest.skip(f"{path} is absent (only development checkouts have ../shared)")
+        pytest.skip(f"{path} is absent: set {DATA_ENV} to the directory holding real/broad")
     return path
 
 

@@ -218,14 +218,14 @@ class NavConfig:
         is all a static detector can see before the attitude is known
     rest_accel_sigma_m_s2 : vibration allowed in that test, added to the white noise of
         the interval's mean reading, m/s²
-    rest_recovery_s : a rest whose specific force passes that test but whose zero-velocity
-        update has been refused this long gets the velocity covariance reset to take it: a
-        gate never locks a rest out for good
-    rest_tilt_recovery_s : a rest whose specific force has failed that test this long, with
-        a steady residual (the scatter of a constant, not the change of an acceleration),
-        gets the tilt and velocity covariance reset to take it: the tilt drifted beyond its
-        covariance. Longer than ``rest_recovery_s``: over a shorter stretch the smooth
-        acceleration of a drive the detector misses can look steady
+    rest_recovery_s : a rest not aided this long (its zero-velocity update refused by its
+        gate), whose specific-force residual is steady, gets the velocity covariance reset
+        to take it: a gate never locks a rest out for good. A residual that changes (the
+        acceleration of a drive the detector could not see) starts the count again
+    rest_tilt_recovery_s : the same for a rest whose specific force keeps failing that
+        test: after this long, steady, the tilt drifted beyond its covariance, and the tilt
+        and velocity covariances are reset. Longer than ``rest_recovery_s``: over a shorter
+        stretch the smooth peak of a drive's acceleration can look steady
     """
 
     filter_rate_hz: float = 100.0

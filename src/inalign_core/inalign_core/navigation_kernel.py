@@ -108,9 +108,8 @@ NAV_STATE = np.dtype(
         ("hold_lla", f8, 3),  # where the current rest began
         ("has_hold", np.bool_),
         ("refused_s", f8),  # how long the current rest has gone without its aiding
-        ("tilt_refused_s", f8),  # and without passing the test of its specific force
-        # the horizontal specific-force residuals of those refused epochs: count, sum, sum
-        # of squares (is what the test refuses steady, as a tilt error, or varying, as motion?)
+        # the horizontal specific-force residuals of its epochs: count, sum, sum of squares
+        # (steady, as at rest, or changing, as in a drive the detector could not see?)
         ("refused_n", np.int64),
         ("refused_sum", f8, 2),
         ("refused_sum2", f8, 2),
@@ -156,7 +155,7 @@ NAV_PARAMS = np.dtype(
         ("rest_check", np.bool_),  # test a rest's specific force before aiding it
         ("rest_accel_var", f8),  # added to the mean reading's noise in that test, (m/s²)²
         ("recovery_s", f8),  # a rest refused this long gets its velocity covariance reset
-        ("tilt_recovery_s", f8),  # its specific force refused, steady, this long: the tilt's
+        ("tilt_recovery_s", f8),  # its specific force refused this long: the tilt's too
         ("zupt_var", f8),
         ("hold_var", f8),
         ("zaru_floor_var", f8),
@@ -456,35 +455,30 @@ def _epoch(
             f_corr[i] = (f_raw[i] - s["accel_bias"][i]) / (1.0 + s["accel_scale"][i])
         g = f_n[2]
         at_rest = True
+        recoverable = True
         if p["rest_check"] and T_acc > 0.0:
             white = max(p["accel_white"][0], p["accel_white"][1], p["accel_white"][2])
             variance = p["rest_accel_var"] + white / T_acc
             gravity_reaction_kernel(f_corr, C_now, g, variance, H3, R3, y3)
             at_rest = gate_outcome(P, H3, R3, y3, p["gate3"]) == ACCEPTED
-            if at_rest:
-                s["tilt_refused_s"] = 0.0
-                s["refused_n"] = 0
-            else:
+            if not at_rest:
                 s["rest_refused"] += 1
-                s["refused_s"] = 0.0  # not a rest the velocity may be reset at
-                _note_refused(s, y3)
-                s["tilt_refused_s"] += T
-                if s["tilt_refused_s"] >= p["tilt_recovery_s"]:
-                    if _steady(s, variance):
-                        # The detector has said "rest" for long while the specific force,
-                        # steady, says otherwise: the tilt drifted beyond its covariance,
-                        # which is reset to take it.
-                        _recover(s, P, y3, g, True)
-                        at_rest = True
-                        s["tilt_refused_s"] = 0.0
-                        s["refused_n"] = 0
-                    else:
-                        # A varying residual is an acceleration the detector could not
-                        # see (a slow drive): no rest. Only a steady stretch from this
-                        # epoch on may be taken for a tilt.
-                        s["tilt_refused_s"] = T
-                        s["refused_n"] = 0
-                        _note_refused(s, y3)
+            _note_residual(s, y3)
+            if s["refused_s"] + T >= p["recovery_s"]:
+                if not _steady(s, variance):
+                    # The residual changes as the acceleration of a drive the detector
+                    # could not see does: no recovery. Only a steady stretch from this
+                    # epoch on may be taken for a rest gone wrong.
+                    recoverable = False
+                    s["refused_s"] = 0.0
+                    s["refused_n"] = 0
+                    _note_residual(s, y3)
+                elif not at_rest and s["refused_s"] + T >= p["tilt_recovery_s"]:
+                    # The detector has said "rest" for long while the specific force,
+                    # steady, says otherwise: the tilt drifted beyond its covariance,
+                    # which is reset to take it.
+                    _recover(s, P, y3, g, True)
+                    at_rest = True
         aided = False
         if at_rest and p["zaru"] and T_acc > 0.0:
             # First after the prediction: its noise is the gyro noise that drove the
@@ -503,9 +497,9 @@ def _epoch(
             before = s["accepted"][ZUPT]
             ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
             aided = s["accepted"][ZUPT] > before
-            if ok and not aided and s["refused_s"] + T >= p["recovery_s"]:
-                # Its gate has refused this rest, whose specific force is gravity's, for too
-                # long: the velocity drifted beyond its covariance, which is reset to take it.
+            if ok and not aided and recoverable and s["refused_s"] + T >= p["recovery_s"]:
+                # Its gate has refused this rest, steady, for too long: the velocity drifted
+                # beyond its covariance, which is reset to take it.
                 _recover(s, P, y3, g, False)
                 ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], ZUPT)
                 aided = s["accepted"][ZUPT] > before
@@ -514,11 +508,10 @@ def _epoch(
             _local_offset(sd["lla"], s["hold_lla"], offset)
             position_hold_kernel(offset, p["hold_var"], H3, R3, y3)
             ok = _apply(s, p, P, x, H3, R3, y3, no_cross, False, p["gate3"], POSITION_HOLD)
-        if at_rest:
-            s["refused_s"] = 0.0 if aided or not p["zupt"] else s["refused_s"] + T
+        s["refused_s"] = 0.0 if aided or not p["zupt"] else s["refused_s"] + T
     else:
         s["refused_s"] = 0.0
-        s["tilt_refused_s"] = 0.0
+    if s["refused_s"] == 0.0:
         s["refused_n"] = 0
     if ok and use_mag:
         H1 = np.zeros((1, n))
@@ -616,8 +609,8 @@ def _recover(s: np.void, P: FloatArray, y: FloatArray, gravity: float, tilt: boo
 
 
 @kernel
-def _note_refused(s: np.void, y: FloatArray) -> None:
-    """Add a refused epoch's specific-force residual (ENU, m/s²) to the stretch's sums."""
+def _note_residual(s: np.void, y: FloatArray) -> None:
+    """Add an epoch's specific-force residual (ENU, m/s²) to its rest's sums."""
     if s["refused_n"] == 0:
         for i in range(2):
             s["refused_sum"][i] = 0.0
@@ -630,14 +623,14 @@ def _note_refused(s: np.void, y: FloatArray) -> None:
 
 @kernel
 def _steady(s: np.void, variance: float) -> bool:
-    """Whether the refused stretch's horizontal residuals scatter about their mean no more
-    than their noise (``variance`` per component, (m/s²)²) allows: the sum of squared
-    deviations, chi-square with 2(n-1) degrees of freedom for a constant residual, within
-    its mean plus five standard deviations. A tilt error is constant over a rest; the
-    acceleration of a drive is not."""
+    """Whether the rest's horizontal residuals scatter about their mean no more than their
+    noise (``variance`` per component, (m/s²)²) allows: the sum of squared deviations,
+    chi-square with 2(n-1) degrees of freedom for a constant residual, within its mean plus
+    five standard deviations. At rest the residual is constant (a tilt error, or nothing);
+    in a drive it is the drive's changing acceleration. Too few epochs tell nothing: steady."""
     n = int(s["refused_n"])
-    if n < 2:
-        return False
+    if n < 3:
+        return True
     scatter = 0.0
     for i in range(2):
         total = s["refused_sum"][i]

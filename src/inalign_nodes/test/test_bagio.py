@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
+from support import shared_data
 
 from inalign_nodes import bagio, cdr
 from inalign_nodes.bagio import (
@@ -23,8 +24,6 @@ from inalign_nodes.bagio import (
 )
 
 ODOM = "nav_msgs/msg/Odometry"
-
-SHARED_BROAD = Path(__file__).resolve().parents[3].parent / "shared" / "data" / "real" / "broad"
 
 
 def _imu(stamp: float, gyro: np.ndarray, accel: np.ndarray, frame_id: str = "imu_link") -> object:
@@ -103,9 +102,7 @@ def test_blocks_return_every_sample_with_its_magnetometer_reading(
 
 
 def test_block_decoder_agrees_with_rosbags_on_a_real_recording() -> None:
-    bag = SHARED_BROAD / "09_undisturbed_fast_rotation_with_breaks_B"
-    if not bag.exists():
-        pytest.skip(f"{bag} is absent (only development checkouts have ../shared)")
+    bag = shared_data("real", "broad", "09_undisturbed_fast_rotation_with_breaks_B")
     with ImuBagReader(bag, block_size=4096) as reader:
         block = next(reader.blocks())
     with AnyReader([bag], default_typestore=typestore()) as reader:
