@@ -32,7 +32,7 @@ from gx2_driver.frames import frd_to_flu, q_enu_flu_from_m, q_ned_frd_from_m
 from gx2_driver.timesync import DeviceClock, TickUnwrapper
 from inalign_core.types import FloatArray
 
-TimestampSource = Literal["device", "host"]
+TimestampSource = Literal["device", "device_fixed", "host"]
 
 
 class Gx2Error(Exception):
@@ -183,8 +183,10 @@ class Gx2Device:
     rate_hz : data rate to program (EEPROM 0xFCA2, written only if it differs, read back);
         None keeps the device's divider
     time_offset : fixed offset added to every stamp, s
-    timestamp_source : "device" (device timer through the offset filter) or "host" (receive
-        time: jittery, only for when the device timer cannot be trusted)
+    timestamp_source : "device" (device timer through the offset filter), "device_fixed"
+        (device timer, the offset taken at the first sample and then held: the device's
+        exact spacing, drifting with its clock, for recordings to be reproduced) or "host"
+        (receive time: jittery, only for when the device timer cannot be trusted)
     use_enu_frame : True: FLU body / ENU world (REP-103); False: the device's FRD / NED
     on_sample : called in the reader thread with each :class:`Gx2Sample`; keep it short. When
         None, samples go to a bounded queue read with :meth:`get_sample`
@@ -223,9 +225,10 @@ class Gx2Device:
         if record not in _STREAMABLE:
             names = ", ".join(f"0x{r:02X}" for r in sorted(_STREAMABLE))
             raise Gx2ConfigError(f"record 0x{record:02X} cannot be streamed as samples ({names})")
-        if timestamp_source not in ("device", "host"):
+        if timestamp_source not in ("device", "device_fixed", "host"):
             raise Gx2ConfigError(
-                f"timestamp_source must be 'device' or 'host', got {timestamp_source!r}"
+                "timestamp_source must be 'device', 'device_fixed' or 'host', got "
+                f"{timestamp_source!r}"
             )
         if rate_hz is not None:
             try:
@@ -257,7 +260,11 @@ class Gx2Device:
         self._on_event = on_event
         self._clock = clock
         self._queue: queue.Queue[Gx2Sample] = queue.Queue(maxsize=max(1, queue_size))
-        self._time = DeviceClock(time_offset=time_offset, time_scale=time_scale)
+        self._time = DeviceClock(
+            time_offset=time_offset,
+            time_scale=time_scale,
+            follow_host=timestamp_source == "device",
+        )
         self._unwrapper = TickUnwrapper()
         # As while streaming with no request outstanding (the opening sequence widens it).
         self._parser = p.StreamParser(headers={self.record})
@@ -794,7 +801,7 @@ class Gx2Device:
                 orientation = q_enu_flu_from_m(rec.m_matrix)
         elif rec.m_matrix is not None and np.all(np.isfinite(rec.m_matrix)):
             orientation = q_ned_frd_from_m(rec.m_matrix)
-        if self.timestamp_source == "device":
+        if self.timestamp_source != "host":
             stamp = self._time.stamp(rec.ticks, host_time)
         else:
             stamp = max(host_time, self._last_host_stamp + 1e-6)

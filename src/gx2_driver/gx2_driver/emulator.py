@@ -311,6 +311,9 @@ class Gx2Emulator:
     strings : identifier strings and firmware number
     on_write : called after each streamed record is written with (record, ticks,
         ``time.perf_counter()``) (benchmarks measure latency from it)
+    start_on_stream : the scenario begins with the first streamed record (a unit switched on
+        just as the driver asks for data; until then it reads the scenario's first sample),
+        so that what a driver records does not depend on how long it took to connect
     """
 
     def __init__(
@@ -322,6 +325,7 @@ class Gx2Emulator:
         faults: Faults | None = None,
         strings: DeviceStrings | None = None,
         on_write: Callable[[int, int, float], None] | None = None,
+        start_on_stream: bool = False,
     ) -> None:
         if not speed > 0.0:
             raise EmulatorError(f"speed must be positive, got {speed}")
@@ -352,6 +356,8 @@ class Gx2Emulator:
         # Scenario state, kept across power cycles; its time counts in integer ticks so that it
         # stays exact over hours.
         self._t_ticks = 0
+        self._start_on_stream = start_on_stream
+        self._scenario_t0: float | None = None if start_on_stream else 0.0
         self._current: SourceSample = next(self._source)
         self._next: SourceSample | None = None
         self._exhausted = False
@@ -536,7 +542,10 @@ class Gx2Emulator:
         period_ticks = p.TICKS_PER_DIVIDER * self.divider
         self._ticks += period_ticks
         ticks = self._ticks % p.TIMER_MODULUS
-        sample = self._sample_at(self._t_s)
+        if self._scenario_t0 is None and self._streaming:
+            self._scenario_t0 = self._t_s
+        t0 = self._scenario_t0
+        sample = self._sample_at(0.0 if t0 is None else self._t_s - t0)
         capacity = p.LINK_BYTES_PER_S * period
         self._tokens = min(self._tokens + capacity, capacity + 2 * max(p.REPLY_LENGTH.values()))
         stalled = (
@@ -813,6 +822,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ideal", action="store_true", help="simulated sensors without errors")
     ap.add_argument("--duration", type=float, default=None, help="exit after this many wall s")
     ap.add_argument(
+        "--start-on-stream",
+        action="store_true",
+        help="the scenario begins with the first streamed record, not with the terminal",
+    )
+    ap.add_argument(
         "--rest", type=float, default=None, metavar="S", help="simulated scenario: initial rest, s"
     )
     ap.add_argument(
@@ -868,7 +882,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if value is not None
         }
         source = make_source(args.scenario, args.rate, args.seed, args.imu, args.ideal, overrides)
-        emulator = Gx2Emulator(args.link, source, args.rate, args.speed, faults)
+        emulator = Gx2Emulator(
+            args.link, source, args.rate, args.speed, faults, start_on_stream=args.start_on_stream
+        )
         emulator.start()
     except EmulatorError as exc:
         print(f"gx2_emulator: {exc}", file=sys.stderr)

@@ -95,7 +95,12 @@ PARAMETERS = (
         low=-10.0,
         high=10.0,
     ),
-    _Param("timestamp_source", "device", "device (timer through a drift filter) or host"),
+    _Param(
+        "timestamp_source",
+        "device",
+        "device (timer through a drift filter), device_fixed (timer, offset held from the "
+        "first sample) or host",
+    ),
     _Param(
         "device_time_scale",
         1.0,
@@ -129,8 +134,10 @@ class Gx2Node(Node):
             raise Gx2ConfigError(
                 f"record {record_name!r} is not one of {', '.join(sorted(RECORDS))}"
             )
-        if source not in ("device", "host"):
-            raise Gx2ConfigError(f"timestamp_source must be device or host, got {source!r}")
+        if source not in ("device", "device_fixed", "host"):
+            raise Gx2ConfigError(
+                f"timestamp_source must be device, device_fixed or host, got {source!r}"
+            )
         self.record = RECORDS[record_name]
         if not self.use_enu:
             self.frame_id = f"{self.frame_id}_ned"

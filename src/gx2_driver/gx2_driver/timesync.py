@@ -91,6 +91,9 @@ class DeviceClock:
     time_scale : device seconds per host second; 1 for a real device, the emulator's
         ``--speed`` when it runs faster than real time
     config : filter tuning
+    follow_host : False: the offset is that of the first sample (after a restart, of its
+        first sample), then held: stamps are the device's time exactly, a host clock that
+        runs apart from it is not followed
     """
 
     def __init__(
@@ -98,12 +101,14 @@ class DeviceClock:
         time_offset: float = 0.0,
         time_scale: float = 1.0,
         config: ClockFilterConfig | None = None,
+        follow_host: bool = True,
     ) -> None:
         if not time_scale > 0.0:
             raise ValueError(f"time_scale must be positive, got {time_scale}")
         self.time_offset = time_offset
         self.time_scale = time_scale
         self.config = config or ClockFilterConfig()
+        self.follow_host = follow_host
         self.resets = 0
         self._unwrapper = TickUnwrapper()
         self._last_stamp = -math.inf
@@ -175,16 +180,8 @@ class DeviceClock:
             self._block_start = self._update_dev = dev
             self._last_dev = dev
         d_dev = dev - self._last_dev
-        self._block_min = min(self._block_min, d)
-        if self._updates == 0:
-            # Until the first block is complete its running minimum is the best estimate.
-            self._estimate = self._block_min
-            self._update_dev = dev
-        if dev - self._block_start >= cfg.block_s:
-            self._update_block(dev)
-        target = self._estimate + self._drift * (dev - self._update_dev)
-        limit = cfg.max_slew * d_dev
-        self._offset += min(max(target - self._offset, -limit), limit)
+        if self.follow_host:
+            self._follow(d, dev, d_dev)
         self._last_dev = dev
         self._last_host = host
         stamp = dev + self._offset + self.time_offset
@@ -195,6 +192,20 @@ class DeviceClock:
             stamp = self._last_stamp + cfg.min_step_s
         self._last_stamp = stamp
         return stamp
+
+    def _follow(self, d: float, dev: float, d_dev: float) -> None:
+        """Move the applied offset towards the filtered (host - device) time ``d``."""
+        cfg = self.config
+        self._block_min = min(self._block_min, d)
+        if self._updates == 0:
+            # Until the first block is complete its running minimum is the best estimate.
+            self._estimate = self._block_min
+            self._update_dev = dev
+        if dev - self._block_start >= cfg.block_s:
+            self._update_block(dev)
+        target = self._estimate + self._drift * (dev - self._update_dev)
+        limit = cfg.max_slew * d_dev
+        self._offset += min(max(target - self._offset, -limit), limit)
 
     def _update_block(self, dev: float) -> None:
         cfg = self.config

@@ -295,3 +295,32 @@ def test_console_script_serves_a_gx2_on_the_link(tmp_path: Path) -> None:
         proc.wait(5)
     assert proc.returncode == 0
     assert not link.exists()
+
+
+def _clock_source(rate_hz: float = 100.0) -> Iterator[Any]:
+    """A level unit at rest whose x specific force is its scenario time (m/s², in g/10)."""
+    from gx2_driver.emulator import SourceSample
+
+    base = next(static_source(rate_hz))
+    k = 0
+    while True:
+        t = k / rate_hz
+        accel = base.accel_m_s2 + np.array([t, 0.0, 0.0])
+        yield SourceSample(t, base.gyro_rad_s, accel, base.mag_t, base.q_enu_flu)
+        k += 1
+
+
+@pytest.mark.parametrize("start_on_stream", [True, False])
+def test_the_scenario_can_begin_with_the_stream(emulated: Emulated, start_on_stream: bool) -> None:
+    # A host that connects 0.3 s late (1.5 device seconds at speed 5) sees the scenario from
+    # its first sample only with start_on_stream; by default the device's time ran meanwhile.
+    _emulator, host = emulated(source=_clock_source(), start_on_stream=start_on_stream)
+    time.sleep(0.3)
+    host.send(p.encode_set_continuous(0xCB))
+    first = _record(host.take(0xCB)[0])
+    assert first.accel_g is not None
+    scenario_t = first.accel_g[0] * 9.80665  # device x is body x
+    if start_on_stream:
+        assert scenario_t == pytest.approx(0.0, abs=1e-3)
+    else:
+        assert scenario_t > 1.0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from gx2_driver.protocol import TICKS_PER_S, TIMER_MODULUS
 from gx2_driver.timesync import DeviceClock, TickUnwrapper
@@ -142,3 +143,16 @@ def test_time_scale_maps_a_fast_emulator_onto_its_own_timeline() -> None:
     receive = receive[0] + (receive - receive[0]) / 5.0
     stamps = _stamps(DeviceClock(time_scale=5.0), ticks, receive)
     np.testing.assert_allclose(np.diff(stamps), 0.01, atol=2e-4)
+
+
+def test_device_fixed_stamps_are_the_device_time_from_the_first_sample() -> None:
+    # follow_host=False (timestamp_source device_fixed): the offset of the first sample is
+    # held, so host jitter and a host clock running 100 ppm apart reach no stamp.
+    ticks, _, receive = _simulate(6000, drift=1e-4)
+    stamps = _stamps(DeviceClock(follow_host=False), ticks, receive)
+    device = np.arange(6000) * (PERIOD_TICKS / TICKS_PER_S)
+    np.testing.assert_allclose(stamps - stamps[0], device, rtol=0.0, atol=1e-6)
+    assert stamps[0] == pytest.approx(receive[0], abs=1e-6)
+    # The filter does follow the host: over the minute its stamps gain the 6 ms of drift.
+    followed = _stamps(DeviceClock(), ticks, receive)
+    assert abs((followed[-1] - followed[0]) - device[-1]) > 5e-3

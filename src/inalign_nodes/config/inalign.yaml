@@ -46,7 +46,7 @@ gx2_node:
     magnetic_field_stddev: 2.0e-07  # T
     orientation_stddev: 0.01  # rad
     time_offset: 0.0  # added to every stamp, s
-    timestamp_source: device  # device (timer through a drift filter) or host
+    timestamp_source: device  # device (timer through a drift filter), device_fixed (timer, offset held from the first sample) or host
     device_time_scale: 1.0  # device seconds per host second (1 for a real unit)
 alignment_node:
   ros__parameters:

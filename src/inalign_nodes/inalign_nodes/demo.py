@@ -355,7 +355,15 @@ def write_params(cfg: DemoConfig, link: Path) -> Path:
     }
     doc = {
         "/**": {"ros__parameters": shared},
-        "gx2_node": {"ros__parameters": {"port": str(link), "device_time_scale": cfg.speed}},
+        # Stamps from the device timer alone (the offset of the first sample held): the
+        # host's scheduling does not reach them, and the same seed records the same data.
+        "gx2_node": {
+            "ros__parameters": {
+                "port": str(link),
+                "device_time_scale": cfg.speed,
+                "timestamp_source": "device_fixed",
+            }
+        },
         "alignment_node": {"ros__parameters": align},
     }
     path = cfg.output / "params.yaml"
@@ -399,6 +407,7 @@ class Listener:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import qos_profile_sensor_data
         from rclpy.signals import SignalHandlerOptions
         from sensor_msgs.msg import Imu
 
@@ -416,13 +425,30 @@ class Listener:
         self.result: Any = None
         # The last diagnostics of each node, by node name: {key: value}.
         self.diagnostics: dict[str, dict[str, str]] = {}
+        # Stamps of the first and the latest raw sample seen, s.
+        self.first_stamp_s: float | None = None
+        self.last_stamp_s: float | None = None
         self.node.create_subscription(Imu, "/alignment/result", self._on_result, LATCHED_QOS)
+        sensor_qos = qos_profile_sensor_data
+        self.node.create_subscription(Imu, "/imu/data_raw", self._on_sample, sensor_qos)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
     def _on_result(self, message: Any) -> None:
         self.result = message
+
+    def _on_sample(self, message: Any) -> None:
+        stamp = message.header.stamp.sec + message.header.stamp.nanosec * 1e-9
+        if self.first_stamp_s is None:
+            self.first_stamp_s = stamp
+        self.last_stamp_s = stamp
+
+    def scenario_s(self) -> float:
+        """Device seconds streamed so far (the scenario begins with the stream)."""
+        if self.first_stamp_s is None or self.last_stamp_s is None:
+            return 0.0
+        return self.last_stamp_s - self.first_stamp_s
 
     def _on_diagnostics(self, message: Any) -> None:
         for status in message.status:
@@ -565,6 +591,7 @@ def run_live(cfg: DemoConfig, procs: Children, params_file: Path, stop: StopRequ
                     *("--link", link, "--scenario", SCENARIO, "--speed", repr(cfg.speed)),
                     *("--seed", str(cfg.seed), "--rate", repr(RATE_HZ)),
                     *("--rest", repr(cfg.rest_s), "--sim-duration", repr(cfg.scenario_duration_s)),
+                    "--start-on-stream",
                 ],
             )
         )
@@ -575,18 +602,25 @@ def run_live(cfg: DemoConfig, procs: Children, params_file: Path, stop: StopRequ
             if time.monotonic() > deadline:
                 raise DemoError(f"the emulator made no {link} within {READY_TIMEOUT_S:g} s")
             time.sleep(0.02)
-        t_device0 = time.monotonic()  # the emulator's scenario starts with its terminal
+        # The scenario begins with the driver's stream (whenever it connects), and its time
+        # is that of the samples: the same seed records the same samples.
         end_s = cfg.rest_s + cfg.swing_s + TAIL_S
         next_report = 10.0
         announced = False
-        while (time.monotonic() - t_device0) * cfg.speed < end_s:
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while listener.scenario_s() < end_s:
             stop.check()
             _check_alive(live)
             listener.spin(0.05)
+            if listener.first_stamp_s is None and time.monotonic() > deadline:
+                raise DemoError(
+                    f"no /imu/data_raw from gx2_node within {READY_TIMEOUT_S:g} s (logs in "
+                    f"{procs.log_dir})"
+                )
             if listener.result is not None and not announced:
                 announced = True
                 say(f"[live] {_result_line(listener.result)}")
-            t = (time.monotonic() - t_device0) * cfg.speed
+            t = listener.scenario_s()
             if next_report <= t < end_s:
                 phase = "rest" if t < cfg.rest_s else "swing"
                 say(f"[live] {next_report:4.0f} / {end_s:.0f} s of the scenario ({phase})")
