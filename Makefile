@@ -24,7 +24,7 @@ help:
 	@echo "             report, in out/demo/ (DEMO_ARGS='--speed 1 --seed 3 ...')"
 	@echo "make test    setup, then ruff, mypy and pytest over src/*/test and test/"
 	@echo "make bench   setup, then the benchmarks: bench/results.md and bench/results.json"
-	@echo "make figures demo, then the README figures into docs/figures/"
+	@echo "make figures a fresh demo, then its table into README.md and figures into docs/figures/"
 
 setup: $(VENV)/.installed $(WS)/install/.built
 
@@ -53,12 +53,13 @@ $(WS)/install/.built: $(VENV)/.installed $(PACKAGE_FILES)
 demo: setup
 	@$(ACTIVATE) && cd $(ROOT) && inalign_demo $(DEMO_ARGS)
 
-# The README's two demo figures, regenerated from a fresh demo run (committed in docs/figures).
-figures: demo
+# The README's demo table and figures, regenerated from a fresh demo run with the default
+# arguments (the figures committed in docs/figures).
+figures: setup
+	@$(ACTIVATE) && cd $(ROOT) && inalign_demo --readme $(ROOT)/README.md
 	@mkdir -p $(ROOT)/docs/figures
-	@cp $(ROOT)/out/demo/report/position.png $(ROOT)/out/demo/report/attitude.png \
-		$(ROOT)/docs/figures/
-	@echo "docs/figures/position.png, docs/figures/attitude.png updated"
+	@cd $(ROOT)/out/demo/report && cp alignment.png position.png attitude.png $(ROOT)/docs/figures/
+	@echo "README.md (the demo table) and docs/figures/{alignment,position,attitude}.png updated"
 
 lint: setup
 	@$(ACTIVATE) && cd $(ROOT) && ruff check src test bench conftest.py \

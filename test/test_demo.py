@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
-from support import INSTALL, executable
+from support import INSTALL, REPO_ROOT, executable
 
 from inalign_core.rotation import quat_conjugate, quat_multiply, quat_to_rotvec
 from inalign_nodes import demo
@@ -199,3 +199,49 @@ def test_ctrl_c_in_the_live_phase_stops_every_process_cleanly(tmp_path: Path) ->
     # The recorder got its SIGINT and closed the bag.
     with AnyReader([out / "live" / "bag"], default_typestore=typestore()) as bag:
         assert any(c.topic == "/imu/data_raw" for c in bag.connections)
+
+
+def _numbers(table: str) -> list[list[tuple[float, float]]]:
+    """Each data row of a markdown table as (value, one unit of its last printed digit)."""
+    rows = []
+    for line in table.strip().splitlines()[2:]:
+        cells = line.strip("|").split("|")[1:]
+        tokens = [x for cell in cells for x in cell.replace("/", " ").split()]
+        rows.append([(float(x), 10.0 ** -len(x.partition(".")[2])) for x in tokens])
+    return rows
+
+
+def test_the_readme_table_is_what_a_fresh_demo_with_the_defaults_prints(tmp_path: Path) -> None:
+    # The demo is deterministic for its seed (the scenario begins with the driver's stream,
+    # stamps come from the device timer alone): the README's table, which `make figures`
+    # writes, is what any fresh run gives, to the last printed digit (one unit of it allowed
+    # for a rounding boundary on another CPU).
+    readme = tmp_path / "README.md"
+    text = (REPO_ROOT / "README.md").read_text()
+    readme.write_text(text)
+    out = tmp_path / "demo"
+    argv = [str(executable("inalign_nodes", "inalign_demo")), "--output", str(out)]
+    done = subprocess.run(
+        [*argv, "--readme", str(readme)],
+        capture_output=True,
+        text=True,
+        env=_environment(),
+        timeout=400,
+    )
+    assert done.returncode == 0, done.stdout + done.stderr
+
+    def table(doc: str) -> str:
+        begin = doc.index(demo.README_BEGIN) + len(demo.README_BEGIN)
+        return doc[begin : doc.index(demo.README_END)]
+
+    committed, fresh = _numbers(table(text)), _numbers(table(readme.read_text()))
+    assert len(committed) == len(fresh) == 4
+    cells = table(text).strip().splitlines()[2:]
+    for row_committed, row_fresh, line in zip(committed, fresh, cells, strict=True):
+        assert len(row_committed) == len(row_fresh) == 13, line
+        for (a, unit), (b, _) in zip(row_committed, row_fresh, strict=True):
+            assert abs(a - b) <= 1.01 * unit, (line, a, b)
+    # The rest of the README is left as it was.
+    assert readme.read_text().replace(table(readme.read_text()), "") == text.replace(
+        table(text), ""
+    )

@@ -45,6 +45,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import dataclasses
 import json
 import math
 import os
@@ -295,6 +296,7 @@ class DemoConfig:
     swing_s: float
     seed: int
     domain_id: int
+    readme: Path | None = None  # a file whose demo table the run's table replaces
 
     @property
     def scenario_duration_s(self) -> float:
@@ -982,6 +984,62 @@ def print_summary(summary: dict[str, Any], labels: dict[str, str]) -> None:
         say(line)
 
 
+README_BEGIN = "<!-- demo table: `make figures` writes it from a fresh run -->"
+README_END = "<!-- end of the demo table -->"
+_README_ROWS = (
+    ("replay_coarse", "coarse"),
+    ("replay_paper", "paper"),
+    ("replay_full", "full"),
+    ("live", "full, live graph"),
+)
+
+
+def markdown_table(summary: dict[str, Any]) -> str:
+    """The README's table of a demo's errors against the truth (from the report's summary)."""
+    times = summary.get("check_times_s", [10.0, 20.0])
+    span = " / ".join(f"{t:g} s" for t in times)
+    lines = [
+        "| run | roll err ° | pitch err ° | yaw err ° | gyro bias err x/y/z °/h "
+        f"| accel bias err x/y/z mg | pos err {span}, m | vel err {span}, m/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    rows = {Path(row["out"]).name: row for row in summary["replays"]}
+    for name, label in _README_ROWS:
+        row = rows.get(name)
+        if row is None or row.get("status") != "aligned":
+            continue
+        cells = [label]
+        cells += [_fixed(row[k], 2) for k in ("roll_error_deg", "pitch_error_deg", "yaw_error_deg")]
+        cells.append(" / ".join(_fixed(v, 0) for v in row["gyro_bias_error_deg_h"]))
+        cells.append(" / ".join(_fixed(v, 1) for v in row["accel_bias_error_mg"]))
+        cells.append(" / ".join(_fixed(row[f"position_error_m_{t:g}s"], 1) for t in times))
+        cells.append(" / ".join(_fixed(row[f"velocity_error_m_s_{t:g}s"], 2) for t in times))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _fixed(value: float, digits: int) -> str:
+    """``value`` with ``digits`` decimals, without the sign of a value that rounds to zero."""
+    text = f"{value:.{digits}f}"
+    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+
+
+def update_readme(path: Path, table: str) -> None:
+    """Replace what stands between the demo-table markers of ``path`` with ``table``."""
+    try:
+        text = path.read_text()
+    except OSError as error:
+        raise DemoError(f"{path}: {error.strerror or error}") from None
+    begin, end = text.find(README_BEGIN), text.find(README_END)
+    if begin < 0 or end < begin:
+        raise DemoError(f"{path}: no lines {README_BEGIN!r} ... {README_END!r} to put the table in")
+    head = text[: begin + len(README_BEGIN)]
+    try:
+        path.write_text(f"{head}\n{table}\n{text[end:]}")
+    except OSError as error:
+        raise DemoError(f"{path}: {error.strerror or error}") from None
+
+
 def _n(value: Any, width: int, digits: int) -> str:
     if value is None:
         return f"{'n/a':>{width}}"
@@ -1034,6 +1092,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--rest", type=float, default=40.0, metavar="S", help="rest, s (40)")
     ap.add_argument("--swing", type=float, default=25.0, metavar="S", help="swing, s (25)")
     ap.add_argument("--seed", type=int, default=0, metavar="N", help="simulation seed (0)")
+    ap.add_argument(
+        "--readme",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the table into FILE between its demo-table markers (make figures)",
+    )
     return ap
 
 
@@ -1052,13 +1117,14 @@ def _config(args: argparse.Namespace) -> DemoConfig:
         swing_s=float(args.swing),
         seed=int(args.seed),
         domain_id=pick_domain_id(),
+        readme=args.readme,
     )
 
 
 def run_demo(cfg: DemoConfig, stop: StopRequest) -> int:
     t_start = time.monotonic()
     out = prepare_output(cfg.output)
-    cfg = DemoConfig(out, cfg.speed, cfg.rest_s, cfg.swing_s, cfg.seed, cfg.domain_id)
+    cfg = dataclasses.replace(cfg, output=out)
     procs = Children(child_environment(cfg.domain_id), out / "logs", stop)
     # This process joins the domain too (its listener node), on the same terms.
     os.environ.update({k: v for k, v in procs.env.items() if k.startswith("ROS_")})
@@ -1125,6 +1191,9 @@ def run_demo(cfg: DemoConfig, stop: StopRequest) -> int:
             "velocity after it)"
         )
         print_summary(summary, labels)
+        if cfg.readme is not None:
+            update_readme(cfg.readme, markdown_table(summary))
+            say(f"[report] the table is in {cfg.readme}")
         full_doc = json.loads((out / "replay_full" / "alignment.json").read_text())
         line = compare_live(live_doc, full_doc)
         if line:
