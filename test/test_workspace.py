@@ -1,4 +1,4 @@
-"""The workspace is what the design says: packages, installed executables, Docker, README."""
+"""The workspace is as documented: packages, installed executables, Docker, README."""
 
 from __future__ import annotations
 

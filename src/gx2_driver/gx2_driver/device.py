@@ -385,7 +385,8 @@ class Gx2Device:
 
         Parameters
         ----------
-        duration_s : sampling time, s (0.001..65.535; the manual recommends 10-30)
+        duration_s : sampling time, s (0.001..65.535; the manual recommends 10-30;
+            docs/gx2-protocol.md §10)
 
         Returns
         -------
@@ -610,7 +611,7 @@ class Gx2Device:
 
     def _write_divider(self, ser: serial.Serial, wanted: int) -> int:
         # The manual warns that the first EEPROM write after power-up sometimes fails: write,
-        # read back, and try once more.
+        # read back, and try once more (docs/gx2-protocol.md §7).
         for _ in range(2):
             self._transact(
                 ser, p.encode_write_eeprom(p.EEPROM_DIVIDER, wanted), p.Command.WRITE_EEPROM

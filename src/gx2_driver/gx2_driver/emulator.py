@@ -1,6 +1,6 @@
 """A byte-exact 3DM-GX2 on a pseudo-terminal, streaming a scenario, with fault injection.
 
-The emulator behaves as the fact sheet (gx2-protocol.md §3.3, §12) says a GX2 does:
+The emulator behaves as ``docs/gx2-protocol.md`` (§9, §13) says a GX2 does:
 
 * power-up in polled mode (or streaming the EEPROM 0xFCA6 record), divider from EEPROM
   0xFCA2, timer counting 384 x divider ticks per cycle, biases zero;

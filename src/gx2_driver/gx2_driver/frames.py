@@ -1,8 +1,8 @@
 """Axis conversion between the GX2's FRD body / NED earth frames and REP-103 FLU / ENU.
 
 The GX2 reports vectors in a forward-right-down body frame and an orientation matrix M with
-``v_FRD = M @ v_NED`` (gx2-protocol.md §4, §10). The rest of the project is FLU / ENU
-(design §4), so this is the only module that knows the device's axes:
+``v_FRD = M @ v_NED`` (docs/gx2-protocol.md §11). The rest of the project is REP-103 FLU /
+ENU (§11.4 there), so this is the only module that knows the device's axes:
 
 * body vectors: ``v_FLU = C_FRD_FLU.T @ v_FRD`` = (x, -y, -z), for accel, gyro and mag;
 * orientation: ``C_enu_flu = C_ENU_NED @ M.T @ C_FRD_FLU``, one rotation on the world side and
@@ -115,7 +115,8 @@ def m_from_q_enu_flu(q_enu_flu: npt.ArrayLike) -> FloatArray:
 def euler_from_m(m_matrix: npt.ArrayLike) -> FloatArray:
     """Roll, pitch, yaw (aerospace ZYX, NED/FRD) the GX2 derives from M, rad, shape (..., 3).
 
-    pitch = asin(-M13), roll = atan2(M23, M33), yaw = atan2(M12, M11) (DCP, sheet §4).
+    pitch = asin(-M13), roll = atan2(M23, M33), yaw = atan2(M12, M11) (docs/gx2-protocol.md
+    §11.2).
     """
     m = np.asarray(m_matrix, dtype=np.float64)
     pitch = np.arcsin(np.clip(-m[..., 0, 2], -1.0, 1.0))

@@ -31,7 +31,8 @@ RECORDS = {"C2": 0xC2, "C8": 0xC8, "CB": 0xCB, "CC": 0xCC, "D3": 0xD3}
 ORIENTATION_RECORDS = {0xC8, 0xCC}
 GYRO_BIAS_CAPTURE_S = 10.0
 
-# Defaults for a GX2-class unit (datasheet noise at 100 Hz, rounded up): REP-145 names.
+# Placeholders for a GX2-class unit at 100 Hz (no datasheet figures were found:
+# docs/gx2-protocol.md §14): REP-145 names.
 DEFAULT_STDDEV = {
     "linear_acceleration_stddev": 0.02,  # m/s²
     "angular_velocity_stddev": 0.006,  # rad/s

@@ -1,9 +1,9 @@
 """3DM-GX2 wire protocol: command encoders, reply codecs, the checksum and a stream parser.
 
-Source of every byte layout: the GX2 fact sheet (``gx2-protocol.md``, §2-§6), itself from the
-"3DM-GX2 Data Communications Protocol" manual v1.19. Offsets are 0-based; every multi-byte
-value is big-endian; floats are IEEE-754 single precision; every reply ends with a 16-bit sum
-of all its preceding bytes. Quantities stay in the device's units and axes here (g, rad/s,
+Source of every byte layout: ``docs/gx2-protocol.md`` §3-§8, itself from the "3DM-GX2 Data
+Communications Protocol" manual v1.19. Offsets are 0-based; every multi-byte value is
+big-endian; floats are IEEE-754 single precision; every reply ends with a 16-bit sum of all
+its preceding bytes. Quantities stay in the device's units and axes here (g, rad/s,
 gauss, body FRD, earth NED); :mod:`gx2_driver.frames` converts them.
 
 This module imports no ROS and does no I/O.
@@ -82,7 +82,7 @@ class Identifier(IntEnum):
     OPTIONS = 3
 
 
-# Total reply length in bytes, echo byte and checksum included (sheet §3.1).
+# Total reply length in bytes, echo byte and checksum included (docs/gx2-protocol.md §4).
 REPLY_LENGTH: dict[int, int] = {
     0xC1: 31,
     0xC2: 31,

@@ -2,7 +2,7 @@
 
 The GX2 timer counts 19,660,800 ticks/s in 32 bits and wraps every 218.45 s. A sample's stamp
 is its device time plus an estimate of (host clock - device clock) plus a fixed ``time_offset``
-for the latency nobody can measure from the host (gx2-protocol.md §6). Stamps therefore keep
+for the latency nobody can measure from the host (docs/gx2-protocol.md §8, §12). Stamps keep
 the device's exact spacing; host scheduling jitter reaches them only through the offset
 estimate, which moves by at most ``max_slew`` seconds per second.
 

@@ -109,7 +109,7 @@ def test_polled_commands_are_answered_one_per_cycle(emulated: Emulated) -> None:
     replies = host.take(0xC2, 3)
     assert np.all(np.diff([_ticks(f) for f in replies]) == 196_608)  # 100 Hz: 384 x 512
     r = _record(replies[0])
-    # Level, at rest: (0, 0, -1) g in the device's z-down frame (sheet §10).
+    # Level, at rest: (0, 0, -1) g in the device's z-down frame (docs/gx2-protocol.md §11.3).
     assert r.accel_g is not None
     np.testing.assert_allclose(r.accel_g, np.array([0.0, 0.0, -1.0]), atol=2e-3)
 

@@ -38,7 +38,7 @@ def test_body_vectors_negate_y_and_z() -> None:
 
 
 def test_a_flat_unit_reads_plus_g_on_z_after_conversion() -> None:
-    # A level GX2 at rest reads (0, 0, -1) g in its z-down frame (sheet §10).
+    # A level GX2 at rest reads (0, 0, -1) g in its z-down frame (docs/gx2-protocol.md §11.3).
     accel_flu = frd_to_flu(np.array([0.0, 0.0, -1.0]) * STANDARD_GRAVITY_M_S2)
     np.testing.assert_allclose(accel_flu, [0.0, 0.0, 9.80665])
 

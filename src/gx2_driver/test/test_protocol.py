@@ -1,4 +1,4 @@
-"""GX2 protocol: the sheet's worked packets, command bytes, and the fuzzed stream parser."""
+"""GX2 protocol: the reference's worked packets, command bytes, and the fuzzed stream parser."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from gx2_driver import protocol as p
 
-# Worked examples of gx2-protocol.md §2 and §5 (computed there from the manual's rules).
+# Worked replies of docs/gx2-protocol.md §3.5 and §7 (built there from the manual's rules).
 SHEET_C2 = bytes.fromhex(
     "c2 00 00 00 00 00 00 00 00 bf 80 00 00 00 00 00 00 00 00 00 00 00 00 00 00 00 03 00 00 02 04"
 )

@@ -5,10 +5,10 @@ the innovation written as *computed minus measured*, so that ``y ~ H x + noise``
 error state of :mod:`inalign_core.error_model` (errors ``computed - true``, phi angle with
 ``C_nb_true = (I + [phi x]) C_nb_computed``, residual biases ``true - estimated``).
 
-The models are the stationary-aiding set of the INS reference (§1.3): zero velocity as in
-PSINS ``alignvn`` and OpenShoe, position hold as a zero-lever-arm position fix, zero angular
-rate as a direct gyro-bias observation with Earth rate (PX4 PR #21691), and a tilt-compensated
-magnetometer heading with the exact Jacobian with respect to the phi angle.
+The models are the usual stationary-aiding set: zero velocity as in PSINS ``alignvn`` and
+OpenShoe, position hold as a zero-lever-arm position fix, zero angular rate as a direct
+gyro-bias observation with Earth rate (PX4 PR #21691), and a tilt-compensated magnetometer
+heading with the exact Jacobian with respect to the phi angle.
 
 The models are compiled kernels filling ``H``, ``R`` and ``y`` in place (the Navigator's
 loop calls them); the functions without ``_kernel`` wrap them as a :class:`Measurement`

@@ -289,7 +289,7 @@ class AlignmentResult:
         )
 
     def to_dict(self) -> dict[str, object]:
-        """The `alignment.json` document (design §7); degrees only in `*_deg` fields."""
+        """The `alignment.json` document (`inalign replay`); degrees only in `*_deg` fields."""
         doc: dict[str, object] = {
             "status": self.status,
             "reason": self.reason,

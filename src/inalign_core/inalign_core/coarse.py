@@ -212,7 +212,7 @@ def triad(
 
 @dataclass(frozen=True)
 class AlignmentFloors:
-    """Limits of static self-alignment (PSINS form; ins-reference §2.1), all in rad.
+    """Limits of static self-alignment (PSINS form, ENU steady state), all in rad.
 
     Attributes
     ----------

@@ -464,7 +464,7 @@ class NoiseModel:
     def gx2(cls) -> NoiseModel:
         """Placeholder profile for a MicroStrain 3DM-GX2 (consumer/industrial MEMS).
 
-        The GX2 datasheet was not found (gx2-protocol.md §7), so these are class values,
+        The GX2 datasheet was not found (docs/gx2-protocol.md §14), so these are class values,
         to be replaced by an Allan analysis of the unit: turn-on gyro bias 0.2 deg/s (the
         quoted "bias stability"), ARW 3.5 deg/√h (ADXRS-class rate noise ≈ 0.06 °/s/√Hz),
         bias instability 20 deg/h over 300 s; accelerometer turn-on bias 5 mg (half the

@@ -876,10 +876,10 @@ class SensorErrorModel:
     def gx2(cls) -> SensorErrorModel:
         """MicroStrain 3DM-GX2 class (MEMS), built on :meth:`NoiseModel.gx2`.
 
-        From the noise model (placeholders, the datasheet was not found; gx2-protocol.md
-        §7): gyro turn-on bias 0.1-0.3 deg/s per axis, ARW 3.5 deg/√h (0.58 deg/s per
-        sample at 100 Hz, like the ROS 1 driver's default 0.012 rad/s), Gauss-Markov
-        instability 20 deg/h over 300 s; accelerometer turn-on bias 2.5-7.5 mg, VRW
+        From the noise model (placeholders, the datasheet was not found;
+        docs/gx2-protocol.md §14): gyro turn-on bias 0.1-0.3 deg/s per axis, ARW 3.5 deg/√h
+        (0.58 deg/s per sample at 100 Hz, like the ROS 1 driver's default 0.012 rad/s),
+        Gauss-Markov instability 20 deg/h over 300 s; accelerometer turn-on bias 2.5-7.5 mg, VRW
         0.12 m/s/√h, instability 0.5 mg over 100 s (at the time of writing). Added here:
         scale factor 0.2 % and misalignment 1 mrad (σ), quantisation of a 16-bit converter
         over ±300 deg/s, ±5 g and ±1.2 G; magnetometer hard iron 2 µT, soft iron 2 % (σ),

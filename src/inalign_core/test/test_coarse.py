@@ -288,7 +288,8 @@ def test_analytic_alignment_unusable_near_the_pole() -> None:
 
 
 def test_floors_match_the_published_limits() -> None:
-    # ins-reference §2.2: 1 mg -> 0.057°; 1 deg/h at 45° -> 5.4° heading floor.
+    # Level floor = bias / g: 1 mg -> 0.057°; heading floor = bias / (w_ie cos L): 1 deg/h
+    # at 45° -> 5.4°.
     floors = alignment_floors(NoiseModel.tactical(), LAT, duration_s=300.0, gravity_m_s2=9.80665)
     assert math.degrees(floors.level_floor_rad) == pytest.approx(0.0573, abs=5e-4)
     assert math.degrees(floors.heading_floor_rad) == pytest.approx(5.39, abs=0.02)

@@ -94,7 +94,8 @@ def test_gx2_preset_matches_the_datasheet_class() -> None:
     np.testing.assert_allclose(imu.arw_rad_sqrt_s_to_deg_sqrt_h(model.gyro_arw_rad_sqrt_s), 3.5)
     vrw_h = imu.vrw_m_s_sqrt_s_to_m_s_sqrt_h(model.accel_vrw_m_s_sqrt_s)
     assert np.all((vrw_h >= 0.1) & (vrw_h <= 0.2))
-    # The point of the GX2 numbers: the gyro bias buries Earth rate (ins-reference §2.2).
+    # The point of the GX2 numbers: the gyro bias buries Earth rate (0.2 deg/s is about 68 x
+    # w_ie cos 45°; docs/gx2-protocol.md §14).
     assert np.all(model.gyro_bias_sigma_rad_s > 50 * earth.OMEGA_E * math.cos(math.pi / 4))
 
 
