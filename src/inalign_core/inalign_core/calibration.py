@@ -18,8 +18,8 @@ one axis) or a cap (small tilts) leaves some axes free. :func:`sphere_coverage` 
 fraction of equal-area cells of the unit sphere (bands of equal height in z, by Archimedes'
 hat-box theorem equal in area, times equal sectors in azimuth) that hold at least one
 direction; the fit refuses data below ``min_coverage`` of the corrected field directions.
-Simulated random caps with 2 µT hard and 2 % soft iron give (median of 5): coverage 0.35 ->
-0.6 µT hard-iron error, 0.49 -> 0.05 µT, 0.61 (a hemisphere) -> 0.03 µT, 1.0 -> 0.005 µT.
+Below about half of the sphere the centre of a cap of directions is poorly determined: the
+hard-iron error grows quickly as the cap shrinks.
 
 Accelerometer (multi-position test in the magnitude form of I. Skog and P. Händel,
 "Calibration of a MEMS inertial measurement unit", XVIII IMEKO World Congress, 2006). At

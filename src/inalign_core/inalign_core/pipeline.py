@@ -37,9 +37,9 @@ class NavSessionConfig:
     only the (rate-limited) magnetometer heading needs the filter: one step of 0.1 s gives
     the same covariance as ten of 0.01 s to a fraction of a per cent (see
     :class:`~inalign_core.navigation.NavConfig`) at a tenth of the cost. None: as at rest.
-    Keep ``filter_rate_hz`` at the IMU rate: on the simulated ``turns`` run (300 s, gx2,
-    three seeds) zero-rate and zero-velocity updates at 20 Hz instead of 100 Hz end with
-    10 m to 10 km of horizontal error instead of 0.04 to 0.2 m.
+    Keep ``filter_rate_hz`` at the IMU rate: each zero-rate and zero-velocity update
+    averages the interval's samples, and longer intervals let the tilt and velocity errors
+    that a rest should remove grow between updates into horizontal error.
     """
 
     mode: str = "full"

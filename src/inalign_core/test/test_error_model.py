@@ -120,8 +120,12 @@ def test_system_matrix_matches_numerical_linearisation_of_the_mechanization(
             _error_rate(e, C, v, lat, h, w_b, f_b) - _error_rate(-e, C, v, lat, h, w_b, f_b)
         ) / (2.0 * steps[j])
     # Entries span 1e-12 (transport-rate terms) to 10 (specific force): compare each
-    # relative to itself, with an absolute floor at the finite-difference noise.
-    np.testing.assert_allclose(F, F_num, rtol=1e-3, atol=1e-12)
+    # relative to itself, with an absolute floor at the finite-difference noise: 1e-12,
+    # and the rounding of the rates (their scale per row: position 50 m/s, velocity
+    # 10 m/s², the rest 1) over the column's step, which differs with the host's BLAS.
+    scale = np.r_[np.full(3, 50.0), np.full(3, 10.0), np.ones(n - 6)]
+    floor = 1e-12 + 100.0 * np.finfo(float).eps * scale[:, None] / steps[None, :]
+    np.testing.assert_array_less(np.abs(F - F_num), floor + 1e-3 * np.abs(F_num))
 
 
 def test_static_error_dynamics_oscillate_at_the_schuler_frequency() -> None:

@@ -154,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 signal.signal(signum, handler)
         if argv is None:
             # The program ends here and the system takes back its memory: the collector
-            # need not walk every object at exit (numba's alone take a quarter of a second).
+            # need not walk every object at exit (numba leaves many behind).
             gc.freeze()
 
 

@@ -477,9 +477,8 @@ def make_executor(context: Context | None = None) -> Executor:
     """The executor of the filter nodes: rclpy's events executor where it exists.
 
     The events executor (C++, in rclpy since Jazzy 7.1.4) serves each message as its event
-    arrives, in arrival order, for a quarter of the CPU time of the Python wait-set loop of
-    the SingleThreadedExecutor: the alignment node, which only takes its two 100 Hz topics
-    once aligned, uses 3.6 % of a core with it and 14.7 % without (bench_live).
+    arrives, in arrival order, without the Python wait-set loop that the
+    SingleThreadedExecutor runs per message (its cost is in ``make bench``).
     ``INALIGN_EXECUTOR=single`` selects the SingleThreadedExecutor instead.
     """
     if os.environ.get("INALIGN_EXECUTOR", "events") != "single":
@@ -496,8 +495,7 @@ def spin(executor: Executor, stop: threading.Event) -> None:
     """Spin until ``stop`` is set or the context shuts down (which sets ``stop``).
 
     Idle, the loop looks at ``stop`` ten times a second. It asks nothing of the context
-    per message: ``Context.ok()`` takes a lock and the handle's, 3.6 us a call, twice per
-    sample at 100 Hz.
+    per message: ``Context.ok()`` takes two locks a call.
     """
     executor.context.on_shutdown(stop.set)
     try:
