@@ -4,6 +4,8 @@ The Aligner is fed IMU samples in stamp order (one at a time or in blocks: the r
 the same for any chunking) and goes through the states
 
     waiting_for_rest -> coarse -> fine -> aligned | failed
+          ^                                          |
+          +------ a failed attempt: the next rest ---+
 
 * **waiting_for_rest**: the GLRT detector (:mod:`inalign_core.static_detector`) watches the
   newest window of samples; the first quiet window starts the static window.
@@ -22,11 +24,20 @@ the same for any chunking) and goes through the states
 
 Samples with NaN/Inf, out of the sensor's range, or whose stamp does not increase are
 counted and never used; a gap in the stamps inside the static window ends it.
+
+An attempt that fails on the data (a gap or motion before ``min_static_s`` of rest, a coarse
+alignment the readings do not allow, diverging innovations) is recorded
+(:attr:`Aligner.failures`, :attr:`Aligner.failed_attempts`) and the Aligner waits for the
+next rest: the detector, the rate and the sample counts go on. A failure that another rest
+cannot mend (``bad_input``: wrong units, no magnetometer) ends the alignment, as does the
+end of the data (:meth:`Aligner.finish`), whose result then carries the last reason and the
+number of failed attempts.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
@@ -69,6 +80,8 @@ SCALE_TOLERANCE = 0.005
 YAW_FRAME_SIGMA = 1e-5
 # The IMU rate is estimated from this many first usable samples.
 RATE_SAMPLES = 21
+# The Aligner keeps the reasons of this many most recent failed attempts (it counts them all).
+FAILURES_KEPT = 100
 
 
 class AlignmentState(StrEnum):
@@ -212,6 +225,31 @@ class SampleCounts:
         return self.non_finite + self.out_of_range + self.non_monotonic
 
 
+@dataclass(frozen=True)
+class AlignmentFailure:
+    """One failed attempt: why, and the static window it had.
+
+    Attributes
+    ----------
+    reason : why it failed, one line
+    window_start_s, window_end_s : its static window (stamps), s; None without one
+    samples : IMU samples in that window
+    """
+
+    reason: str
+    window_start_s: float | None = None
+    window_end_s: float | None = None
+    samples: int = 0
+
+    def to_dict(self) -> dict[str, object]:
+        """Its entry in `alignment.json`'s ``failures``."""
+        return {
+            "reason": self.reason,
+            "static_window": {"start": self.window_start_s, "end": self.window_end_s},
+            "samples": self.samples,
+        }
+
+
 @dataclass(frozen=True, eq=False)
 class AlignmentResult:
     """The outcome of an alignment.
@@ -238,6 +276,9 @@ class AlignmentResult:
     declination_rad : the declination used (for the compass heading in reports)
     heading_reference : "magnetic", or "none" when the heading is a choice (no
         magnetometer): then there is no compass heading
+    failed_attempts : attempts that failed before this result (and this one, when it is a
+        failure of a static window)
+    failures : the most recent :data:`FAILURES_KEPT` of those, oldest first
     """
 
     status: str
@@ -260,6 +301,8 @@ class AlignmentResult:
     h_m: float = 0.0
     declination_rad: float = 0.0
     heading_reference: str = "magnetic"
+    failed_attempts: int = 0
+    failures: tuple[AlignmentFailure, ...] = ()
 
     @property
     def aligned(self) -> bool:
@@ -298,6 +341,8 @@ class AlignmentResult:
             "samples": self.samples,
             "rate_hz": self.rate_hz,
             "heading_reference": self.heading_reference,
+            "failed_attempts": self.failed_attempts,
+            "failures": [failure.to_dict() for failure in self.failures],
         }
         if not self.aligned:
             doc.update(
@@ -491,7 +536,14 @@ class Aligner:
         self.state = AlignmentState.WAITING
         self.result: AlignmentResult | None = None
         self.rate_hz = 0.0
+        # Attempts that failed on the data, and the most recent of them.
+        self.failed_attempts = 0
+        self.failures: deque[AlignmentFailure] = deque(maxlen=FAILURES_KEPT)
+        self._ending = False
         self._last_stamp = -math.inf
+        # The first finite stamp, and whether every finite stamp so far equals it.
+        self._first_stamp: float | None = None
+        self._stamps_equal = True
         self._startup: list[
             tuple[
                 float, FloatArray, FloatArray, FloatArray, bool, FloatArray, FloatArray, FloatArray
@@ -601,6 +653,11 @@ class Aligner:
             ).all(axis=1)
         counts.out_of_range += int(np.count_nonzero(finite & ~in_range))
         keep = finite & in_range
+        stamps = t[np.isfinite(t)]
+        if stamps.shape[0]:
+            if self._first_stamp is None:
+                self._first_stamp = float(stamps[0])
+            self._stamps_equal = self._stamps_equal and bool(np.all(stamps == self._first_stamp))
         gaps = np.zeros(t.shape[0], dtype=bool)
         last = self._last_stamp
         max_gap = self.config.max_gap_s
@@ -616,19 +673,41 @@ class Aligner:
         return keep, gaps[keep]
 
     def finish(self) -> AlignmentResult:
-        """End of the data: close the static window as it stands and return the result."""
-        if self.result is None:
-            if self._window is not None:
-                self._end_window("end of data")
-            else:
-                reason = (
-                    "no rest found in the data"
-                    if self.counts.received > self.counts.rejected
-                    else "no valid samples"
-                )
-                self._fail(reason, bad_input=self.counts.received == self.counts.rejected)
-        assert self.result is not None
+        """End of the data: close the static window as it stands and return the result.
+
+        With no window open, a failure: that of the last failed attempt if there was one
+        (its reason, with the number of failed attempts), else no rest or no valid samples.
+        A failure here when at least half of the stamps did not increase says so first
+        (:meth:`stamp_problem`) and is bad input.
+        """
+        self._ending = True
+        if self.result is not None:
+            return self.result
+        if self._window is not None:
+            self._end_window("end of data")
+        elif self.failures:
+            self._fail_after_attempts()
+        else:
+            valid = self.counts.received > self.counts.rejected
+            self._fail("no rest found in the data" if valid else "no valid samples", not valid)
+        result = self.result
+        assert result is not None
+        problem = self.stamp_problem()
+        if problem is not None and not result.aligned and not result.bad_input:
+            reason = f"{problem}: such samples are dropped; {result.reason}"
+            self.result = replace(result, reason=reason, bad_input=True)
         return self.result
+
+    def stamp_problem(self) -> str | None:
+        """What is wrong with the stamps, when at least half of the samples were dropped for
+        stamps that do not increase (else None): how many, and the value when all are equal."""
+        counts = self.counts
+        if counts.received == 0 or 2 * counts.non_monotonic < counts.received:
+            return None
+        text = f"{counts.non_monotonic} of {counts.received} stamps do not increase"
+        if self._stamps_equal and self._first_stamp is not None:
+            text += f" (all equal {self._first_stamp:.3f} s)"
+        return text
 
     def leftover(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """Raw samples given after the window's end: (stamps, gyro, accel, mag)."""
@@ -712,6 +791,8 @@ class Aligner:
             self._coarse_rows.append(row)
             if t - win.start_s >= self.config.coarse_s:
                 self._coarse_alignment()
+                if self._window is not win:  # the attempt failed
+                    return
         elif self._navigator is not None:
             self._pending_nav.append(row)
         if self.result is None and t - win.start_s >= self.config.max_static_s:
@@ -940,6 +1021,8 @@ class Aligner:
         self.state = AlignmentState.ALIGNED
         self.result = AlignmentResult(
             status="aligned",
+            failed_attempts=self.failed_attempts,
+            failures=tuple(self.failures),
             reason=why,
             mode=cfg.mode,
             window_start_s=win.start_s,
@@ -961,19 +1044,64 @@ class Aligner:
         )
 
     def _fail(self, reason: str, bad_input: bool = False) -> None:
+        """A failed attempt: the Aligner waits for the next rest, unless another rest cannot
+        mend it (``bad_input``) or the data has ended; then it is the result."""
         win = self._window
+        if win is not None:
+            self.failed_attempts += 1
+            self.failures.append(
+                AlignmentFailure(
+                    reason=reason,
+                    window_start_s=win.start_s,
+                    window_end_s=win.end_s,
+                    samples=win.samples,
+                )
+            )
+        if bad_input or self._ending:
+            self._failed(AlignmentFailure(reason, *self._window_span()), bad_input)
+            return
+        self._next_attempt()
+
+    def _fail_after_attempts(self) -> None:
+        """The result at the end of the data after failed attempts: the last one's."""
+        last = self.failures[-1]
+        n = self.failed_attempts
+        reason = last.reason if n == 1 else f"{last.reason} (the last of {n} failed attempts)"
+        self._failed(replace(last, reason=reason), bad_input=False)
+
+    def _window_span(self) -> tuple[float | None, float | None, int]:
+        win = self._window
+        return (None, None, 0) if win is None else (win.start_s, win.end_s, win.samples)
+
+    def _failed(self, failure: AlignmentFailure, bad_input: bool) -> None:
         self.state = AlignmentState.FAILED
         self.result = AlignmentResult(
             status="failed",
-            reason=reason,
+            reason=failure.reason,
             mode=self.config.mode,
             bad_input=bad_input,
-            window_start_s=None if win is None else win.start_s,
-            window_end_s=None if win is None else win.end_s,
-            samples=0 if win is None else win.samples,
+            window_start_s=failure.window_start_s,
+            window_end_s=failure.window_end_s,
+            samples=failure.samples,
             rate_hz=self.rate_hz,
             lat_rad=self.config.lat_rad,
             lon_rad=self.config.lon_rad,
             h_m=self.config.h_m,
             declination_rad=self.config.declination_rad,
+            failed_attempts=self.failed_attempts,
+            failures=tuple(self.failures),
         )
+
+    def _next_attempt(self) -> None:
+        """Back to waiting for rest: the window and its filter go; the detector, the rate,
+        the stamps and the counts of the input stay."""
+        self.state = AlignmentState.WAITING
+        self._window = None
+        self._lag = []
+        self._quiet_lost_at = None
+        self._coarse_rows = []
+        self._coarse_q = None
+        self._navigator = None
+        self._pending_nav = []
+        self.counts.in_window = 0
+        self.counts.mag_in_window = 0

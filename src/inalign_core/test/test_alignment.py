@@ -357,3 +357,106 @@ def test_leftover_samples_are_the_raw_readings_for_the_navigation() -> None:
     np.testing.assert_array_equal(gyro, sim.gyro_rad_s[first:])  # not bias-corrected twice
     np.testing.assert_array_equal(accel, sim.accel_m_s2[first:])
     np.testing.assert_array_equal(mag, sim.mag_t[first:])
+
+
+def _feed(cfg: AlignerConfig, chunk: int, *arrays: np.ndarray) -> tuple[Aligner, AlignmentResult]:
+    aligner = Aligner(cfg)
+    t = arrays[0]
+    for i in range(0, t.shape[0], chunk):
+        aligner.add(*(a[i : i + chunk] for a in arrays))
+    return aligner, aligner.finish()
+
+
+def test_a_gap_fails_its_attempt_and_the_rest_after_it_aligns_whatever_the_chunking() -> None:
+    t, gyro, accel, mag = _static(20.0)
+    t[300:] += 1.0  # one second lost after 3 s of rest
+    cfg = AlignerConfig(min_static_s=5.0, max_static_s=30.0, coarse_s=2.0)
+    results = []
+    for chunk in (t.shape[0], 100, 7):
+        aligner, result = _feed(cfg, chunk, t, gyro, accel, mag)
+        assert result.aligned and result.reason == "end of data"
+        assert result.failed_attempts == aligner.failed_attempts == 1
+        (failure,) = result.failures
+        assert failure.reason.startswith(f"gap in the data at {t[300]:.3f} s after 2.")
+        assert failure.window_end_s is not None and failure.window_end_s < t[300]
+        # The new window starts at the gap: the 17 s of rest after it.
+        assert result.window_start_s == t[300]
+        assert aligner.counts.gaps == 1 and aligner.counts.in_window == result.samples
+        results.append(result)
+    for other in results[1:]:
+        assert other.window_end_s == results[0].window_end_s
+        assert other.q_enu_flu is not None and results[0].q_enu_flu is not None
+        np.testing.assert_array_equal(other.q_enu_flu, results[0].q_enu_flu)
+    doc = results[0].to_dict()
+    assert doc["failed_attempts"] == 1
+    assert doc["failures"] == [
+        {
+            "reason": results[0].failures[0].reason,
+            "static_window": {
+                "start": results[0].failures[0].window_start_s,
+                "end": results[0].failures[0].window_end_s,
+            },
+            "samples": results[0].failures[0].samples,
+        }
+    ]
+
+
+def test_rests_too_short_each_fail_once_and_the_end_says_the_last_reason_and_the_count() -> None:
+    t, gyro, accel, mag = _static(20.0)
+    for start in (300, 700, 1100):  # three rests of 3 s, each ended by a turn of 1 s
+        gyro[start : start + 100] += 1.0
+    gyro[1100:] += 1.0
+    cfg = AlignerConfig(min_static_s=5.0, max_static_s=30.0, coarse_s=2.0)
+    aligner, result = _feed(cfg, 100, t, gyro, accel, mag)
+    assert result.status == "failed" and not result.bad_input
+    assert result.failed_attempts == 3 and len(result.failures) == 3
+    assert all("motion detected" in f.reason for f in result.failures)
+    assert result.reason == f"{result.failures[-1].reason} (the last of 3 failed attempts)"
+    assert result.window_end_s == result.failures[-1].window_end_s
+    assert aligner.state is AlignmentState.FAILED
+
+
+def test_no_rest_at_all_ends_at_the_end_of_the_data_without_an_attempt() -> None:
+    t, gyro, accel, mag = _static(10.0)
+    gyro += np.sin(np.arange(t.shape[0]) / 10.0)[:, None]  # never still
+    aligner = Aligner(AlignerConfig(min_static_s=5.0, max_static_s=30.0, coarse_s=2.0))
+    assert aligner.add(t, gyro, accel, mag) is None
+    result = aligner.finish()
+    assert result.reason == "no rest found in the data" and result.failed_attempts == 0
+
+
+def test_a_failure_another_rest_cannot_mend_ends_the_alignment_at_once() -> None:
+    t, gyro, accel, _ = _static(20.0)
+    aligner = Aligner(AlignerConfig(min_static_s=5.0, max_static_s=8.0, coarse_s=2.0))
+    result = aligner.add(t, gyro, accel, None)
+    assert result is not None and result.bad_input and "no magnetometer" in result.reason
+    assert aligner.state is AlignmentState.FAILED and result.failed_attempts == 1
+
+
+@pytest.mark.parametrize("equal", [True, False])
+def test_stamps_that_do_not_increase_are_said_first_when_the_alignment_fails(equal: bool) -> None:
+    t, gyro, accel, mag = _static(10.0)
+    # All equal, or frozen after the first second (a rest of 0.8 s before it).
+    t[:] = 1000.0 if equal else t
+    t[100:] = t[99]
+    aligner = Aligner(AlignerConfig(min_static_s=5.0, max_static_s=8.0, coarse_s=2.0))
+    result = aligner.add(t, gyro, accel, mag) or aligner.finish()
+    assert result.status == "failed" and result.bad_input
+    assert aligner.counts.non_monotonic == (999 if equal else 900)
+    if equal:
+        assert result.reason == (
+            "999 of 1000 stamps do not increase (all equal 1000.000 s): such samples are "
+            "dropped; no rest found in the data"
+        )
+    else:
+        assert result.reason.startswith(
+            "900 of 1000 stamps do not increase: such samples are dropped; end of data after 0."
+        )
+
+
+def test_duplicated_samples_still_align() -> None:
+    t, gyro, accel, mag = _static(10.0)
+    twice = [np.repeat(a, 2, axis=0) for a in (t, gyro, accel, mag)]
+    aligner = Aligner(AlignerConfig(min_static_s=5.0, max_static_s=8.0, coarse_s=2.0))
+    result = aligner.add(*twice) or aligner.finish()
+    assert result.aligned and aligner.counts.non_monotonic == t.shape[0]
