@@ -67,7 +67,7 @@ def _consumed(samples: Samples) -> Samples:
     return Samples(samples.t, samples.w, samples.f, m)
 
 
-def _reference(samples: Samples) -> AlignmentResult:
+def _reference_aligner(samples: Samples) -> Aligner:
     """The core Aligner over paired samples, one at a time as the node feeds it."""
     values = params.resolve(params.ALIGNMENT_PARAMS, ALIGNMENT, "test")
     aligner = Aligner(params.aligner_config(values), params.noise_model(values))
@@ -76,8 +76,13 @@ def _reference(samples: Samples) -> AlignmentResult:
             samples.t[k : k + 1], samples.w[k : k + 1], samples.f[k : k + 1], samples.m[k : k + 1]
         )
         if result is not None:
-            return result
-    return aligner.finish()
+            break
+    return aligner
+
+
+def _reference(samples: Samples) -> AlignmentResult:
+    """The result of :func:`_reference_aligner` (at the end of the samples if not before)."""
+    return _reference_aligner(samples).finish()
 
 
 class Harness:
@@ -238,19 +243,36 @@ def test_stamps_going_backwards_are_counted_and_dropped(harness: Harness) -> Non
     _assert_same_result(harness.results[0], _reference(_consumed(clean)))
 
 
-def test_a_gap_in_the_data_fails_alignment_with_its_reason_and_publishes_nothing(
-    harness: Harness,
+def test_a_gap_fails_its_attempt_once_logged_and_counted_and_the_rest_after_it_aligns(
+    harness: Harness, capfd: pytest.CaptureFixture[str]
 ) -> None:
-    clean = _rest()
+    clean = _rest(8.0)
     keep = (clean.t < T0 + 1.5) | (clean.t > T0 + 2.5)  # one second lost after 1.5 s of rest
-    harness.feed(clean.take(keep))
+    samples = clean.take(keep)
+    before_gap = samples.take(samples.t < T0 + 3.0)
+    harness.feed(before_gap)
     status, values = harness.status(harness.alignment)
-    assert values["state"] == "failed"
-    assert status.level == DiagnosticStatus.ERROR
-    assert "gap in the data" in status.message and "at least 2 s needed" in status.message
-    assert int(values["gaps"]) == 1
-    harness.spin_for(0.2)
-    assert harness.results == [], "a failed alignment published a result"
+    # The attempt failed; the node waits for (or is in) the next rest by itself.
+    assert values["state"] in ("waiting_for_rest", "coarse")
+    assert status.level == DiagnosticStatus.WARN
+    assert values["failed_attempts"] == "1" and int(values["gaps"]) == 1
+    gap_at = float(samples.t[samples.t > T0 + 2.5][0])
+    assert values["last_failure"].startswith(f"gap in the data at {gap_at:.3f} s after 1.")
+    assert values["last_failure"].endswith("at least 2 s needed")
+    assert values["last_failure"] in status.message and "attempt 2" in status.message
+    assert harness.results == [], "a failed attempt published a result"
+
+    harness.feed(samples.take(samples.t >= T0 + 3.0))
+    assert harness.spin_until(lambda: bool(harness.results)), "no alignment after the gap"
+    expected = _reference(_consumed(samples))
+    assert expected.aligned and expected.failed_attempts == 1
+    _assert_same_result(harness.results[0], expected)
+    assert expected.window_start_s is not None and expected.window_start_s > T0 + 2.5
+    status, values = harness.status(harness.alignment)
+    assert status.level == DiagnosticStatus.OK and values["state"] == "aligned"
+    assert values["failed_attempts"] == "1"
+    logged = [line for line in capfd.readouterr().err.splitlines() if "attempt 1 failed" in line]
+    assert len(logged) == 1 and "gap in the data" in logged[0], logged
 
 
 def test_a_rest_lost_to_a_noise_model_that_does_not_fit_says_so_in_the_diagnostics(
@@ -263,11 +285,12 @@ def test_a_rest_lost_to_a_noise_model_that_does_not_fit_says_so_in_the_diagnosti
     unit = Samples(clean.t, w0 + 0.1 * (clean.w - w0), f0 + 2.0 * (clean.f - f0), clean.m)
     harness.feed(unit)
     status, values = harness.status(harness.alignment)
-    expected = _reference(_consumed(unit))
-    assert values["state"] == "failed" and expected.status == "failed"
-    assert "`inalign allan` on a recording of it at rest" in expected.reason
-    assert status.message == f"failed: {expected.reason}"
-    assert values["reason"] == expected.reason
+    expected = _reference_aligner(_consumed(unit))
+    assert expected.failures and values["failed_attempts"] == str(expected.failed_attempts)
+    last = expected.failures[-1].reason
+    assert "`inalign allan` on a recording of it at rest" in last
+    assert values["last_failure"] == last and last in status.message
+    assert status.level == DiagnosticStatus.WARN
 
 
 def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(

@@ -1064,20 +1064,20 @@ class Aligner:
 
     def _fail_after_attempts(self) -> None:
         """The result at the end of the data after failed attempts: the last one's."""
-        last = self.failures[-1]
-        n = self.failed_attempts
-        reason = last.reason if n == 1 else f"{last.reason} (the last of {n} failed attempts)"
-        self._failed(replace(last, reason=reason), bad_input=False)
+        self._failed(self.failures[-1], bad_input=False)
 
     def _window_span(self) -> tuple[float | None, float | None, int]:
         win = self._window
         return (None, None, 0) if win is None else (win.start_s, win.end_s, win.samples)
 
     def _failed(self, failure: AlignmentFailure, bad_input: bool) -> None:
+        """The final result: this failure, with the number of failed attempts if several."""
+        n = self.failed_attempts
+        reason = failure.reason if n <= 1 else f"{failure.reason} (the last of {n} failed attempts)"
         self.state = AlignmentState.FAILED
         self.result = AlignmentResult(
             status="failed",
-            reason=failure.reason,
+            reason=reason,
             mode=self.config.mode,
             bad_input=bad_input,
             window_start_s=failure.window_start_s,

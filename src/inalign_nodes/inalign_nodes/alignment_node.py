@@ -6,11 +6,14 @@ given to :meth:`inalign_core.alignment.Aligner.add`; everything numeric, includi
 bad sample and when alignment ends, happens there, as in `inalign replay`. The result goes out
 once on `alignment/result` (the Imu bundle of :mod:`inalign_nodes.conversions`) and
 `alignment/initial_pose`, reliable and transient-local so a later strapdown node still gets
-it. A failed alignment publishes nothing but an ERROR diagnostic with its reason, until
-`alignment/restart`, or until the stamps jump back by more than a second (a looping bag),
-which also starts a new alignment. From a result (or a failure) to the next restart the
-node does not listen to `imu/mag`: nothing needs it, and each message costs the driver a
-delivery and this node a wake-up.
+it. An attempt that fails on the data (a gap, motion before enough rest) is logged once, as a
+warning with its reason, and counted in the diagnostics; the Aligner then waits for the next
+rest by itself. A failure another rest cannot mend (wrong units, no magnetometer) publishes
+nothing but an ERROR diagnostic with its reason, until `alignment/restart`. A stamp jumping
+back by more than a second (a looping bag, :class:`inalign_core.stamps.Timeline`) starts a
+new alignment too. From a result (or a final failure) to the next restart the node does not
+listen to `imu/mag`: nothing needs it, and each message costs the driver a delivery and
+this node a wake-up.
 """
 
 from __future__ import annotations
@@ -32,10 +35,10 @@ from gx2_driver.messages import stamp_parts
 from inalign_core.alignment import Aligner, AlignmentResult, AlignmentState, compass_heading_deg
 from inalign_core.imu import Calibration
 from inalign_core.rotation import quat_to_euler
+from inalign_core.stamps import Timeline
 from inalign_nodes import params
 from inalign_nodes.conversions import alignment_row, fill, initial_pose_row
 from inalign_nodes.node_support import (
-    JUMP_BACK_S,
     LATCHED_QOS,
     MagPairing,
     ParameterUpdates,
@@ -79,8 +82,9 @@ class AlignmentNode(Node):
         self.imu_messages = 0
         self.after_result = 0
         self.restarts = 0
+        self._failures_logged = 0
         self._last_input = -math.inf
-        self._newest = -math.inf
+        self.timeline = Timeline()
         self.events = QosEvents(self)
         self.pub_result = self.create_publisher(
             Imu, "alignment/result", LATCHED_QOS, event_callbacks=self.events.publisher()
@@ -107,13 +111,13 @@ class AlignmentNode(Node):
     ) -> None:
         self.imu_messages += 1
         self._last_input = time.monotonic()
-        if stamp < self._newest - JUMP_BACK_S:
+        newest = self.timeline.newest_s
+        if self.timeline.take(stamp):
             self.get_logger().warning(
-                f"stamp {stamp:.3f} s is {self._newest - stamp:.1f} s before the newest sample "
+                f"stamp {stamp:.3f} s is {newest - stamp:.1f} s before the newest sample "
                 "(a restarted recording?): alignment restarted"
             )
             self.restart()
-        self._newest = max(self._newest, stamp)
         mag = self.mag.take(stamp)
         if self.aligner.result is not None:
             # Done: the Aligner would keep every further sample as a leftover.
@@ -122,7 +126,23 @@ class AlignmentNode(Node):
         self.frame_id = frame_id
         result = self.aligner.add([stamp], [gyro], [accel], [mag])
         if result is not None:
+            self._failures_logged = self.aligner.failed_attempts
             self._on_result(result)
+        elif self.aligner.failed_attempts > self._failures_logged:
+            self._log_failures()
+
+    def _log_failures(self) -> None:
+        """One warning per failed attempt not logged yet (the Aligner waits for the next rest)."""
+        aligner = self.aligner
+        new = aligner.failed_attempts - self._failures_logged
+        failures = list(aligner.failures)[-new:]
+        first = aligner.failed_attempts - len(failures) + 1
+        for number, failure in enumerate(failures, start=first):
+            self.get_logger().warning(
+                f"alignment attempt {number} failed: {failure.reason}; waiting for the next rest"
+            )
+        self._failures_logged = aligner.failed_attempts
+        self.publish_diagnostics()
 
     def _on_result(self, result: AlignmentResult) -> None:
         # Done, aligned or not: the magnetometer is not needed again before a restart.
@@ -165,7 +185,7 @@ class AlignmentNode(Node):
         self.mag.clear()
         self.sensors.start_mag()
         self.after_result = 0
-        self._newest = -math.inf
+        self._failures_logged = 0
         self.restarts += 1
 
     def _on_restart(
@@ -213,8 +233,11 @@ class AlignmentNode(Node):
             "lost_messages": self.events.lost,
             "ignored_after_result": self.after_result,
             "restarts": self.restarts,
+            "failed_attempts": aligner.failed_attempts,
+            "last_failure": aligner.failures[-1].reason if aligner.failures else "",
             "rate_hz": fmt(aligner.rate_hz),
         }
+        stamp_problem = aligner.stamp_problem()
         if result is not None and result.aligned:
             values.update(_result_values(result))
             status.level = DiagnosticStatus.OK
@@ -225,6 +248,16 @@ class AlignmentNode(Node):
         elif time.monotonic() - self._last_input > STALE_INPUT_S:
             status.level = DiagnosticStatus.WARN
             status.message = f"{aligner.state.value}: no samples on imu/data_raw"
+        elif stamp_problem is not None:
+            status.level = DiagnosticStatus.WARN
+            status.message = f"{aligner.state.value}: {stamp_problem}"
+        elif aligner.failures:
+            n = aligner.failed_attempts
+            status.level = DiagnosticStatus.WARN
+            status.message = (
+                f"{aligner.state.value} (attempt {n + 1}; {n} failed, the last: "
+                f"{aligner.failures[-1].reason})"
+            )
         else:
             status.level = DiagnosticStatus.OK
             status.message = aligner.state.value

@@ -26,7 +26,7 @@ import numpy as np
 from inalign_core import error_model as em
 from inalign_core.alignment import Aligner, AlignmentResult
 from inalign_core.imu import Calibration
-from inalign_core.navigation import NavOutput
+from inalign_core.navigation import Navigator, NavOutput
 from inalign_core.pipeline import NavigationSession
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
@@ -292,7 +292,8 @@ class FilterTrace:
 
     Sampled after each block the Aligner takes: stamp (s), attitude ``q_enu_flu`` (4,), gyro
     bias (rad/s) and accelerometer bias (m/s²) with their standard deviations, and the
-    attitude (phi, E N U) standard deviation in rad. Empty in mode coarse (no filter).
+    attitude (phi, E N U) standard deviation in rad. Empty in mode coarse (no filter). After
+    failed attempts, the trace is that of the last attempt's filter.
     """
 
     FIELDS = (
@@ -307,10 +308,16 @@ class FilterTrace:
 
     def __init__(self) -> None:
         self.rows: list[FloatArray] = []
+        self._navigator: Navigator | None = None
 
     def sample(self, aligner: Aligner) -> None:
         nav = aligner._navigator
-        if nav is None or (self.rows and self.rows[-1][0] == nav.stamp_s):
+        if nav is None:
+            return
+        if nav is not self._navigator:  # a new attempt
+            self._navigator = nav
+            self.rows = []
+        if self.rows and self.rows[-1][0] == nav.stamp_s:
             return
         sd = np.sqrt(np.diag(nav.covariance))
         self.rows.append(
@@ -423,8 +430,11 @@ def _run(args: argparse.Namespace, progress: Progress) -> int:
             trace.save(out_dir / "filter.npz")
     elapsed = time.perf_counter() - started
     rate = reader.counts.imu / elapsed if elapsed > 0 else math.inf
+    earlier = result.failed_attempts if result.aligned else 0
+    attempts = f"; {earlier} earlier attempt{'s' if earlier > 1 else ''} failed" if earlier else ""
     print(
-        f"{result.status}: {result.reason}; {reader.counts.imu} samples in {elapsed:.1f} s "
-        f"({rate:,.0f} samples/s); wrote {args.output}/alignment.json and {args.output}/bag"
+        f"{result.status}: {result.reason}{attempts}; {reader.counts.imu} samples in "
+        f"{elapsed:.1f} s ({rate:,.0f} samples/s); wrote {args.output}/alignment.json and "
+        f"{args.output}/bag"
     )
     return 0 if result.aligned else EXIT_ALIGNMENT_FAILED

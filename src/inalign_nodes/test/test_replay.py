@@ -24,9 +24,12 @@ def write_bag(
     accel: np.ndarray,
     mag: np.ndarray | None,
     storage: str = "mcap",
+    recorded_s: np.ndarray | None = None,
 ) -> Path:
-    """A bag with /imu/data_raw (and /imu/mag) from arrays, as a driver would record it."""
+    """A bag with /imu/data_raw (and /imu/mag) from arrays, as a driver would record it:
+    recorded at the stamps, or at ``recorded_s`` (the recorder's clock, in the bag's order)."""
     n = stamps.shape[0]
+    recorded = stamps if recorded_s is None else recorded_s
     imu = np.zeros((n, 37))
     imu[:, 4] = -1.0
     imu[:, 13:16] = gyro
@@ -42,9 +45,9 @@ def write_bag(
         if mag_block is not None:
             writer.add_topic("/imu/mag", MAG_TYPE)
         for i in range(n):
-            writer.write_raw("/imu/data_raw", float(stamps[i]), imu_block[i].tobytes())
+            writer.write_raw("/imu/data_raw", float(recorded[i]), imu_block[i].tobytes())
             if mag_block is not None:
-                writer.write_raw("/imu/mag", float(stamps[i]), mag_block[i].tobytes())
+                writer.write_raw("/imu/mag", float(recorded[i]), mag_block[i].tobytes())
     return path
 
 
@@ -459,3 +462,47 @@ def test_a_stop_and_go_replay_counts_its_rests_and_stops_at_each(
     assert len(ends) >= 5
     speeds = [float(np.linalg.norm(twist[np.searchsorted(stamps, e) - 1])) for e in ends]
     assert max(speeds) <= 0.05, speeds
+
+
+def test_a_gap_early_in_the_rest_fails_one_attempt_and_the_replay_aligns_on_the_rest_after_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # 60 s at rest with a second lost 5 s in, the default windows (10 to 60 s).
+    sim = simulate(make_scenario("static", duration_s=60.0), imu="gx2", seed=1)
+    lost = (sim.stamps - sim.stamps[0] >= 5.0) & (sim.stamps - sim.stamps[0] < 6.0)
+    keep = ~lost
+    gap_end = float(sim.stamps[np.flatnonzero(lost)[-1] + 1])
+    arrays = (sim.stamps[keep], sim.gyro_rad_s[keep], sim.accel_m_s2[keep], sim.mag_t[keep])
+    bag = write_bag(tmp_path / "bag", *arrays)
+    code, out, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"))
+    assert code == 0, err
+    assert out.startswith("aligned: end of data; 1 earlier attempt failed; "), out
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["status"] == "aligned" and doc["failed_attempts"] == 1
+    (failure,) = doc["failures"]
+    assert failure["reason"].startswith(f"gap in the data at {gap_end:.3f} s after 4.")
+    assert failure["static_window"]["end"] < gap_end
+    # The 54 s after the gap.
+    assert doc["static_window"]["start"] == gap_end
+    assert doc["static_window"]["end"] - doc["static_window"]["start"] > 53.0
+    assert doc["input"]["gaps"] == 1
+
+
+def test_a_replay_whose_rests_all_fail_exits_2_with_the_last_reason_and_the_count(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sim = simulate(make_scenario("static", duration_s=16.0), imu="gx2", seed=2)
+    keep = (sim.stamps - sim.stamps[0]) % 4.0 < 3.0  # 3 s of data, then a second lost
+    arrays = (sim.stamps[keep], sim.gyro_rad_s[keep], sim.accel_m_s2[keep], sim.mag_t[keep])
+    bag = write_bag(tmp_path / "bag", *arrays)
+    params = str(_params(tmp_path))  # at least 5 s of rest
+    code, out, _ = _replay(capsys, str(bag), "-o", str(tmp_path / "out"), "--params", params)
+    assert code == 2
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["status"] == "failed" and doc["attitude"] is None
+    assert doc["failed_attempts"] == 4 == len(doc["failures"])
+    reasons = [f["reason"] for f in doc["failures"]]
+    assert all(r.startswith("gap in the data at ") for r in reasons[:3]), reasons
+    assert reasons[3].startswith("end of data after 2.") and reasons[3].endswith("5 s needed")
+    assert doc["reason"] == f"{reasons[3]} (the last of 4 failed attempts)"
+    assert out.startswith(f"failed: {doc['reason']}; ")
