@@ -3,8 +3,11 @@
 The bag is streamed block by block (never loaded whole) through the same core objects the
 alignment and strapdown nodes run, configured from the same parameter file; what the live
 graph would publish goes to `OUT/bag/`, the result to `OUT/alignment.json`, the filter's
-estimates over the static window to `OUT/filter.npz` (:class:`FilterTrace`). Exit status: 0
-aligned, 2 alignment failed (alignment.json says why), 1 bad input.
+estimates over the static window to `OUT/filter.npz` (:class:`FilterTrace`). Where the stamps
+jump back (a looping recording, :class:`inalign_core.stamps.Timeline`) the replay starts
+again as the nodes do: a new alignment on the samples after the jump, navigation from its
+result (:class:`Stretches`); alignment.json is then the last stretch's, and lists the
+restarts. Exit status: 0 aligned, 2 alignment failed (alignment.json says why), 1 bad input.
 """
 
 from __future__ import annotations
@@ -24,10 +27,11 @@ from typing import Any, TextIO
 import numpy as np
 
 from inalign_core import error_model as em
-from inalign_core.alignment import Aligner, AlignmentResult
+from inalign_core.alignment import Aligner, AlignmentResult, SampleCounts
 from inalign_core.imu import Calibration
 from inalign_core.navigation import Navigator, NavOutput
 from inalign_core.pipeline import NavigationSession
+from inalign_core.stamps import Timeline
 from inalign_core.types import FloatArray
 from inalign_nodes import cdr, params
 from inalign_nodes.bagio import BagWriter, ImuBagReader, ImuBlock
@@ -95,6 +99,11 @@ class Progress:
         self._shown = -1.0
         self._start: float | None = None
 
+    def jumped_back(self, by_s: float) -> None:
+        """The stamps jumped back by ``by_s`` seconds: the bar goes on from where it is."""
+        if self._start is not None:
+            self._start -= by_s
+
     def update(self, stamps: FloatArray) -> None:
         """The stamps of the block just read."""
         if not self.enabled or stamps.size == 0:
@@ -126,6 +135,76 @@ class Progress:
         self.stream.flush()
 
 
+@dataclass(frozen=True)
+class JumpBack:
+    """Where the stamps jumped back: the newest stamp before, the one that starts again, s."""
+
+    newest_s: float
+    stamp_s: float
+
+
+class Stretches:
+    """The bag's blocks cut where the stamps jump back, as the nodes cut the stream.
+
+    Iterating gives the blocks of the current stretch (a block that holds a jump is cut
+    there); :meth:`next_stretch` moves on to the next one. The first sample after a jump
+    gets no magnetometer sample: the one recorded before it belongs to the stream that
+    ended, and the nodes, pairing by stamps, leave it out too.
+    """
+
+    def __init__(self, blocks: Iterator[ImuBlock]) -> None:
+        self._blocks = blocks
+        self._pending: ImuBlock | None = None
+        self._ended = False
+        self.timeline = Timeline()
+        self.jumps: list[JumpBack] = []
+
+    def __iter__(self) -> Stretches:
+        return self
+
+    def __next__(self) -> ImuBlock:
+        if self._ended:
+            raise StopIteration
+        block = self._pending if self._pending is not None else next(self._blocks, None)
+        self._pending = None
+        if block is None:
+            self._ended = True
+            raise StopIteration
+        n = self.timeline.split(block.stamps)
+        if n == len(block):
+            return block
+        self._ended = True
+        self.jumps.append(JumpBack(self.timeline.newest_s, float(block.stamps[n])))
+        head, tail = _cut(block, n)
+        tail.mag_t[0] = np.nan
+        self._pending = tail
+        if n == 0:
+            raise StopIteration
+        return head
+
+    @property
+    def jumped(self) -> bool:
+        """The current stretch ended where the stamps jumped back (not at the end of the bag)."""
+        return self._pending is not None
+
+    def next_stretch(self) -> bool:
+        """Move on to the stretch after a jump back; False at the end of the bag."""
+        if self._pending is None:
+            return False
+        self._ended = False
+        self.timeline.restart()
+        return True
+
+
+def _cut(block: ImuBlock, n: int) -> tuple[ImuBlock, ImuBlock]:
+    """The first ``n`` samples of a block, and the others (their magnetometer rows copied)."""
+    head = ImuBlock(block.stamps[:n], block.gyro_rad_s[:n], block.accel_m_s2[:n], block.mag_t[:n])
+    tail = ImuBlock(
+        block.stamps[n:], block.gyro_rad_s[n:], block.accel_m_s2[n:], block.mag_t[n:].copy()
+    )
+    return head, tail
+
+
 class Replay:
     """One replay: configuration, the core objects, the output bag."""
 
@@ -145,7 +224,11 @@ class Replay:
         self.nav_calibration: Calibration = (
             self.calibration if args.calibration else params.calibration(nav)
         )
-        self.aligner = Aligner(params.aligner_config(align), self.noise_align, self.calibration)
+        self.aligner_config = params.aligner_config(align)
+        self.aligner = Aligner(self.aligner_config, self.noise_align, self.calibration)
+        # The counts of the Aligners of earlier stretches.
+        self.earlier_counts = SampleCounts()
+        self.restarts: list[dict[str, object]] = []
         self.nav_config = params.nav_session_config(nav)
         self.q_base_imu = mounting_quaternion(nav["mounting_rpy_deg"])
         self.odom_frame: str = nav["odom_frame_id"]
@@ -159,6 +242,56 @@ class Replay:
         are several), or the one so far if none."""
         ids = reader.counts.frame_ids
         return sorted(ids)[0] if ids else self.frame_id
+
+    def align(
+        self,
+        reader: ImuBagReader,
+        stretch: Stretches,
+        progress: Progress,
+        trace: FilterTrace,
+    ) -> AlignmentResult | None:
+        """The Aligner over the stretch's blocks until its result, or to the end of the bag
+        (then the result the data leaves). None when the stretch ends where the stamps jump
+        back with no result yet: the nodes then start again without one."""
+        reader.block_size = ALIGNMENT_BLOCK
+        for block in stretch:
+            self.frame_id = self.imu_frame(reader)
+            progress.update(block.stamps)
+            result = self.aligner.add(block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t)
+            trace.sample(self.aligner)
+            if result is not None:
+                reader.block_size = NAVIGATION_BLOCK
+                return result
+        if stretch.jumped:
+            return None
+        result = self.aligner.finish()
+        trace.sample(self.aligner)
+        return result
+
+    def restart(self, jump: JumpBack, result: AlignmentResult | None) -> None:
+        """Start again where the stamps jumped back, as the nodes do: a new Aligner, no
+        navigation until its result; the stretch that ended is listed in ``restarts``."""
+        aligner = self.aligner
+        self.restarts.append(
+            {
+                "stamp_s": jump.stamp_s,
+                "newest_s": jump.newest_s,
+                "before": {
+                    "status": aligner.state.value if result is None else result.status,
+                    "reason": "" if result is None else result.reason,
+                    "failed_attempts": aligner.failed_attempts,
+                },
+            }
+        )
+        for name in ("received", "non_finite", "out_of_range", "non_monotonic", "gaps"):
+            total = getattr(self.earlier_counts, name) + getattr(aligner.counts, name)
+            setattr(self.earlier_counts, name, total)
+        self.aligner = Aligner(self.aligner_config, self.noise_align, self.calibration)
+        self.session = None
+
+    def input_count(self, name: str) -> int:
+        """A count of the Aligners' input (:class:`SampleCounts`) over every stretch."""
+        return int(getattr(self.earlier_counts, name) + getattr(self.aligner.counts, name))
 
     def open_writer(self, path: Path, storage: str) -> BagWriter:
         writer = BagWriter(path, storage=storage)
@@ -371,47 +504,41 @@ def _run(args: argparse.Namespace, progress: Progress) -> int:
         with output_path(args.output, overwrite=args.overwrite) as out_dir:
             out_dir.mkdir()
             with replay.open_writer(out_dir / "bag", args.storage) as writer:
-                result: AlignmentResult | None = None
-                blocks = reader.blocks()
-                for block in blocks:
-                    replay.frame_id = replay.imu_frame(reader)
-                    progress.update(block.stamps)
-                    result = replay.aligner.add(
-                        block.stamps, block.gyro_rad_s, block.accel_m_s2, block.mag_t
-                    )
-                    trace.sample(replay.aligner)
-                    if result is not None:
+                stretches = Stretches(reader.blocks())
+                while True:
+                    result = replay.align(reader, stretches, progress, trace)
+                    if result is not None and result.aligned:
+                        replay.start_navigation(result, writer)
+                        replay.navigate(writer, *replay.aligner.leftover())
+                        replay.navigate_blocks(writer, reader, stretches, progress)
+                    else:
+                        for block in stretches:  # read for its counts (alignment.json)
+                            progress.update(block.stamps)
+                    if not stretches.next_stretch():
                         break
-                if result is None:
-                    result = replay.aligner.finish()
-                    trace.sample(replay.aligner)
-                else:
-                    reader.block_size = NAVIGATION_BLOCK
-                if result.aligned:
-                    replay.start_navigation(result, writer)
-                    replay.navigate(writer, *replay.aligner.leftover())
-                    replay.navigate_blocks(writer, reader, blocks, progress)
-                else:
-                    for block in blocks:  # the rest is read for its counts (alignment.json)
-                        progress.update(block.stamps)
+                    jump = stretches.jumps[-1]
+                    replay.restart(jump, result)
+                    progress.jumped_back(jump.newest_s - jump.stamp_s)
                 progress.finish()
                 if reader.counts.imu == 0:
                     raise CliError(f"{args.bag}: topic {args.imu_topic} has no messages")
+            # The last stretch ends at the end of the bag: the Aligner had its say.
+            assert result is not None
             if result.bad_input:
                 raise CliError(f"{args.bag}: {result.reason}")
             document = result.to_dict()
-            counts = replay.aligner.counts
             document["input"] = {
                 "bag": str(args.bag),
                 "imu_topic": args.imu_topic,
                 "mag_topic": args.mag_topic,
                 "imu_messages": reader.counts.imu,
                 "mag_messages": reader.counts.mag,
-                "skipped_non_finite": counts.non_finite,
-                "skipped_out_of_range": counts.out_of_range,
-                "skipped_non_monotonic": counts.non_monotonic,
-                "gaps": counts.gaps,
+                "skipped_non_finite": replay.input_count("non_finite"),
+                "skipped_out_of_range": replay.input_count("out_of_range"),
+                "skipped_non_monotonic": replay.input_count("non_monotonic"),
+                "gaps": replay.input_count("gaps"),
             }
+            document["restarts"] = replay.restarts
             if replay.session is not None:
                 stats = replay.session.navigator.stats
                 document["navigation"] = {
@@ -432,6 +559,12 @@ def _run(args: argparse.Namespace, progress: Progress) -> int:
     rate = reader.counts.imu / elapsed if elapsed > 0 else math.inf
     earlier = result.failed_attempts if result.aligned else 0
     attempts = f"; {earlier} earlier attempt{'s' if earlier > 1 else ''} failed" if earlier else ""
+    if stretches.jumps:
+        first, n = stretches.jumps[0], len(stretches.jumps)
+        attempts += (
+            f"; started again {n} time{'s' if n > 1 else ''} where the stamps jumped back (the "
+            f"first at {first.stamp_s:.3f} s, {first.newest_s - first.stamp_s:.1f} s back)"
+        )
     print(
         f"{result.status}: {result.reason}{attempts}; {reader.counts.imu} samples in "
         f"{elapsed:.1f} s ({rate:,.0f} samples/s); wrote {args.output}/alignment.json and "

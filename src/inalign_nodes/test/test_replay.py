@@ -506,3 +506,66 @@ def test_a_replay_whose_rests_all_fail_exits_2_with_the_last_reason_and_the_coun
     assert reasons[3].startswith("end of data after 2.") and reasons[3].endswith("5 s needed")
     assert doc["reason"] == f"{reasons[3]} (the last of 4 failed attempts)"
     assert out.startswith(f"failed: {doc['reason']}; ")
+
+
+def _odometry_stamps(bag: Path) -> np.ndarray:
+    with AnyReader([bag], default_typestore=typestore()) as reader:
+        wanted = [c for c in reader.connections if c.topic == "/odometry/ins"]
+        raws = [raw for _, _, raw in reader.messages(connections=wanted)]
+    decoded = cdr.decode(cdr.ODOMETRY_TYPE, raws) if raws else None
+    return np.zeros(0) if decoded is None else decoded[0]
+
+
+def test_stamps_jumping_back_start_the_replay_again_as_the_nodes_start_again(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # 60 s at rest, recorded in order, whose stamps jump back 15 min after 15 s (a looping
+    # source): the nodes start again there, align on the 45 s after it and navigate.
+    sim = simulate(make_scenario("static", duration_s=60.0), imu="gx2", seed=1)
+    stamps = sim.stamps.copy()
+    stamps[1500:] -= 900.0
+    bag = write_bag(
+        tmp_path / "bag", stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t,
+        recorded_s=sim.stamps,
+    )  # fmt: skip
+    code, out, err = _replay(
+        capsys, str(bag), "-o", str(tmp_path / "out"), "--params", str(_params(tmp_path))
+    )
+    assert code == 0, err
+    assert (
+        f"started again 1 time where the stamps jumped back (the first at {stamps[1500]:.3f}" in out
+    )
+    doc = json.loads((tmp_path / "out" / "alignment.json").read_text())
+    assert doc["status"] == "aligned"
+    ((restart),) = doc["restarts"]
+    assert restart["stamp_s"] == stamps[1500] and restart["newest_s"] == stamps[1499]
+    # The stretch before was still aligning (15 s of a window up to 30 s): given up, as live.
+    assert restart["before"]["status"] == "fine"
+    assert doc["static_window"]["start"] >= stamps[1500]
+    assert doc["static_window"]["end"] - doc["static_window"]["start"] >= 29.9
+    assert doc["input"]["skipped_non_monotonic"] == 0
+    # Navigation from that result to the end: every later sample, none before the jump.
+    # (The stamps come back from the bag as whole nanoseconds: compared within a microsecond.)
+    after = stamps[1500:][stamps[1500:] > doc["static_window"]["end"] + 1e-6]
+    assert after.shape[0] > 1000
+    assert doc["navigation"]["samples"] == doc["navigation"]["odometry_messages"] == len(after)
+    np.testing.assert_allclose(_odometry_stamps(tmp_path / "out" / "bag"), after, rtol=0, atol=1e-6)
+
+
+def test_a_bag_whose_stamps_are_all_equal_says_that_they_do_not_increase(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sim = simulate(make_scenario("static", duration_s=60.0), imu="gx2", seed=1)
+    stamps = np.full_like(sim.stamps, 1000.0)
+    bag = write_bag(
+        tmp_path / "bag", stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t,
+        recorded_s=sim.stamps,
+    )  # fmt: skip
+    code, _, err = _replay(capsys, str(bag), "-o", str(tmp_path / "out"))
+    assert code == cli.EXIT_BAD_INPUT
+    (line,) = err.strip().splitlines()
+    assert line == (
+        f"inalign replay: {bag}: 5999 of 6000 stamps do not increase (all equal 1000.000 s): "
+        "such samples are dropped; no rest found in the data"
+    )
+    assert not (tmp_path / "out").exists()
