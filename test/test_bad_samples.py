@@ -9,173 +9,27 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 import types
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from nav_msgs.msg import Odometry
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from diagnostic_msgs.msg import DiagnosticStatus
+from node_harness import (
+    T0,
+    Harness,
+    Samples,
+    assert_same_result,
+    at_rest,
+    consumed,
+    reference,
+    reference_aligner,
+    result_message,
+)
 from rclpy.node import Node
-from rclpy.parameter import Parameter
-from sensor_msgs.msg import Imu, MagneticField
+from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
-
-from gx2_driver.messages import stamp_parts
-from inalign_core import simulate as sim
-from inalign_core.alignment import Aligner, AlignmentResult
-from inalign_nodes import params
-from inalign_nodes.alignment_node import AlignmentNode
-from inalign_nodes.conversions import alignment_row, fill
-from inalign_nodes.node_support import LATCHED_QOS
-from inalign_nodes.strapdown_node import StrapdownNode
-
-ALIGNMENT = {"min_static_s": 2.0, "max_static_s": 3.0, "coarse_s": 1.0}
-T0 = 1_700_000_000.0
-
-
-@dataclass
-class Samples:
-    """IMU samples (stamps (N,), gyro (N, 3), accel (N, 3), mag (N, 3) with NaN = none)."""
-
-    t: np.ndarray
-    w: np.ndarray
-    f: np.ndarray
-    m: np.ndarray
-
-    def take(self, keep: np.ndarray) -> Samples:
-        return Samples(self.t[keep], self.w[keep], self.f[keep], self.m[keep])
-
-
-def _rest(duration_s: float = 5.0, seed: int = 3) -> Samples:
-    scenario = sim.make_scenario("static", duration_s=duration_s, t0_s=T0)
-    s = sim.simulate(scenario, "gx2", seed)
-    # The stamps as a message carries them (whole nanoseconds), as the nodes see them.
-    stamps = np.array([sec + nsec * 1e-9 for sec, nsec in map(stamp_parts, s.stamps)])
-    return Samples(stamps, s.gyro_rad_s, s.accel_m_s2, s.mag_t)
-
-
-def _consumed(samples: Samples) -> Samples:
-    """The samples as the nodes pair them: each IMU sample with the previous one's field."""
-    m = np.vstack([np.full((1, 3), np.nan), samples.m[:-1]])
-    return Samples(samples.t, samples.w, samples.f, m)
-
-
-def _reference_aligner(samples: Samples) -> Aligner:
-    """The core Aligner over paired samples, one at a time as the node feeds it."""
-    values = params.resolve(params.ALIGNMENT_PARAMS, ALIGNMENT, "test")
-    aligner = Aligner(params.aligner_config(values), params.noise_model(values))
-    for k in range(samples.t.shape[0]):
-        result = aligner.add(
-            samples.t[k : k + 1], samples.w[k : k + 1], samples.f[k : k + 1], samples.m[k : k + 1]
-        )
-        if result is not None:
-            break
-    return aligner
-
-
-def _reference(samples: Samples) -> AlignmentResult:
-    """The result of :func:`_reference_aligner` (at the end of the samples if not before)."""
-    return _reference_aligner(samples).finish()
-
-
-class Harness:
-    """A context with the nodes under test, a feeding publisher and recording subscriptions."""
-
-    def __init__(self, *, strapdown: bool = False) -> None:
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.alignment = AlignmentNode(
-            context=self.context,
-            parameter_overrides=[Parameter(k, value=v) for k, v in ALIGNMENT.items()],
-        )
-        self.nodes: list[Node] = [self.alignment]
-        self.strapdown: StrapdownNode | None = None
-        if strapdown:
-            self.strapdown = StrapdownNode(context=self.context)
-            self.nodes.append(self.strapdown)
-        self.feeder = rclpy.create_node("feeder", context=self.context)
-        self.nodes.append(self.feeder)
-        self.pub_imu = self.feeder.create_publisher(Imu, "imu/data_raw", 1000)
-        self.pub_mag = self.feeder.create_publisher(MagneticField, "imu/mag", 1000)
-        self.pub_result = self.feeder.create_publisher(Imu, "alignment/result", LATCHED_QOS)
-        self.results: list[Imu] = []
-        self.odometry: list[Odometry] = []
-        self.diagnostics: list[DiagnosticArray] = []
-        self.feeder.create_subscription(Imu, "alignment/result", self.results.append, LATCHED_QOS)
-        self.feeder.create_subscription(Odometry, "odometry/ins", self.odometry.append, 1000)
-        self.feeder.create_subscription(
-            DiagnosticArray, "/diagnostics", self.diagnostics.append, 50
-        )
-        self.executor = SingleThreadedExecutor(context=self.context)
-        for node in self.nodes:
-            self.executor.add_node(node)
-        self.spin_for(0.2)
-
-    def spin_until(self, done: Callable[[], bool], timeout_s: float = 10.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not done() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.01)
-        return done()
-
-    def spin_for(self, seconds: float) -> None:
-        deadline = time.monotonic() + seconds
-        while time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.01)
-
-    def feed(self, samples: Samples, chunk: int = 50) -> None:
-        """Publish each IMU sample then its magnetometer sample, as gx2_node does."""
-        nodes = [n for n in (self.alignment, self.strapdown) if n is not None]
-        for start in range(0, samples.t.shape[0], chunk):
-            stop = min(start + chunk, samples.t.shape[0])
-            targets = [n.imu_messages + stop - start for n in nodes]
-            for k in range(start, stop):
-                imu = Imu()
-                imu.header.frame_id = "imu_link"
-                imu.header.stamp.sec, imu.header.stamp.nanosec = stamp_parts(samples.t[k])
-                imu.orientation_covariance[0] = -1.0
-                w, f = samples.w[k], samples.f[k]
-                imu.angular_velocity.x, imu.angular_velocity.y, imu.angular_velocity.z = w
-                a = imu.linear_acceleration
-                a.x, a.y, a.z = f
-                self.pub_imu.publish(imu)
-                if np.all(np.isfinite(samples.m[k])):
-                    mag = MagneticField()
-                    mag.header = imu.header
-                    field = mag.magnetic_field
-                    field.x, field.y, field.z = samples.m[k]
-                    self.pub_mag.publish(mag)
-            reached = self.spin_until(
-                lambda targets=targets: all(
-                    n.imu_messages >= target for n, target in zip(nodes, targets, strict=True)
-                )
-            )
-            assert reached, "the nodes did not take the published samples"
-
-    def status(self, node: AlignmentNode | StrapdownNode) -> tuple[Any, dict[str, str]]:
-        """The node's newest published diagnostic status and its values."""
-        self.diagnostics.clear()
-        node.publish_diagnostics()
-
-        def mine() -> list[Any]:
-            name = f"{node.get_name()}:"
-            return [s for a in self.diagnostics for s in a.status if s.name.startswith(name)]
-
-        self.spin_until(lambda: bool(mine()))
-        status = mine()[-1]
-        return status, {kv.key: kv.value for kv in status.values}
-
-    def close(self) -> None:
-        self.executor.shutdown()
-        for node in reversed(self.nodes):
-            node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 @pytest.fixture
@@ -192,23 +46,10 @@ def nav_harness() -> Iterator[Harness]:
     h.close()
 
 
-def _assert_same_result(message: Imu, expected: AlignmentResult) -> None:
-    row = np.array(
-        [message.orientation.x, message.orientation.y, message.orientation.z, message.orientation.w]
-    )
-    np.testing.assert_array_equal(row, alignment_row(expected)[0:4])
-    stamp = (message.header.stamp.sec, message.header.stamp.nanosec)
-    assert stamp == stamp_parts(expected.window_end_s or 0.0)
-    np.testing.assert_array_equal(
-        [message.angular_velocity.x, message.angular_velocity.y, message.angular_velocity.z],
-        expected.gyro_bias_rad_s,
-    )
-
-
 def test_nan_inf_and_saturated_samples_are_counted_and_never_reach_the_filter(
     harness: Harness,
 ) -> None:
-    clean = _rest()
+    clean = at_rest()
     bad = clean.take(np.ones(clean.t.shape[0], dtype=bool))
     bad.w = bad.w.copy()
     bad.f = bad.f.copy()
@@ -225,11 +66,11 @@ def test_nan_inf_and_saturated_samples_are_counted_and_never_reach_the_filter(
     # The result is that of the stream without them: nothing of them was integrated.
     keep = np.ones(clean.t.shape[0], dtype=bool)
     keep[list({**spoilt, **saturated})] = False
-    _assert_same_result(harness.results[0], _reference(_consumed(clean).take(keep)))
+    assert_same_result(harness.results[0], reference(consumed(clean).take(keep)))
 
 
 def test_stamps_going_backwards_are_counted_and_dropped(harness: Harness) -> None:
-    clean = _rest()
+    clean = at_rest()
     order = list(range(clean.t.shape[0]))
     # Three stale samples (up to 0.6 s old) re-sent late, and one duplicate.
     for at, old in ((100, 60), (180, 179), (181, 120)):
@@ -240,13 +81,13 @@ def test_stamps_going_backwards_are_counted_and_dropped(harness: Harness) -> Non
     _, values = harness.status(harness.alignment)
     assert int(values["rejected_non_monotonic"]) == 4
     assert int(values["gaps"]) == 0
-    _assert_same_result(harness.results[0], _reference(_consumed(clean)))
+    assert_same_result(harness.results[0], reference(consumed(clean)))
 
 
 def test_a_gap_fails_its_attempt_once_logged_and_counted_and_the_rest_after_it_aligns(
     harness: Harness, capfd: pytest.CaptureFixture[str]
 ) -> None:
-    clean = _rest(8.0)
+    clean = at_rest(8.0)
     keep = (clean.t < T0 + 1.5) | (clean.t > T0 + 2.5)  # one second lost after 1.5 s of rest
     samples = clean.take(keep)
     before_gap = samples.take(samples.t < T0 + 3.0)
@@ -264,9 +105,9 @@ def test_a_gap_fails_its_attempt_once_logged_and_counted_and_the_rest_after_it_a
 
     harness.feed(samples.take(samples.t >= T0 + 3.0))
     assert harness.spin_until(lambda: bool(harness.results)), "no alignment after the gap"
-    expected = _reference(_consumed(samples))
+    expected = reference(consumed(samples))
     assert expected.aligned and expected.failed_attempts == 1
-    _assert_same_result(harness.results[0], expected)
+    assert_same_result(harness.results[0], expected)
     assert expected.window_start_s is not None and expected.window_start_s > T0 + 2.5
     status, values = harness.status(harness.alignment)
     assert status.level == DiagnosticStatus.OK and values["state"] == "aligned"
@@ -280,12 +121,12 @@ def test_a_rest_lost_to_a_noise_model_that_does_not_fit_says_so_in_the_diagnosti
 ) -> None:
     # The node's GX2 model against a unit with a ten times quieter gyro and twice the
     # accelerometer noise: the detector loses the rest with nothing moving.
-    clean = _rest()
+    clean = at_rest()
     w0, f0 = clean.w.mean(axis=0), clean.f.mean(axis=0)
     unit = Samples(clean.t, w0 + 0.1 * (clean.w - w0), f0 + 2.0 * (clean.f - f0), clean.m)
     harness.feed(unit)
     status, values = harness.status(harness.alignment)
-    expected = _reference_aligner(_consumed(unit))
+    expected = reference_aligner(consumed(unit))
     assert expected.failures and values["failed_attempts"] == str(expected.failed_attempts)
     last = expected.failures[-1].reason
     assert "`inalign allan` on a recording of it at rest" in last
@@ -296,7 +137,7 @@ def test_a_rest_lost_to_a_noise_model_that_does_not_fit_says_so_in_the_diagnosti
 def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
     harness: Harness,
 ) -> None:
-    clean = _rest()
+    clean = at_rest()
     harness.feed(Samples(clean.t, clean.w, clean.f, np.full_like(clean.m, np.nan)))
     status, values = harness.status(harness.alignment)
     assert values["state"] == "failed"
@@ -322,23 +163,16 @@ def test_a_missing_magnetometer_fails_alignment_instead_of_guessing_the_heading(
     harness.feed(later)
     assert harness.spin_until(lambda: bool(harness.results))
     # The magnetometer subscribed again pairs as before (the heading is the same).
-    _assert_same_result(harness.results[0], _reference(_consumed(later)))
+    assert_same_result(harness.results[0], reference(consumed(later)))
     _, values = harness.status(harness.alignment)
     assert values["listening_to_mag"] == "False"
-
-
-def _result_message(result: AlignmentResult) -> Imu:
-    message = fill(Imu(), alignment_row(result))
-    message.header.frame_id = "imu_link"
-    message.header.stamp.sec, message.header.stamp.nanosec = stamp_parts(result.window_end_s or 0.0)
-    return message
 
 
 def test_strapdown_skips_bad_samples_and_resets_when_time_jumps_back(
     nav_harness: Harness,
 ) -> None:
     h = nav_harness
-    rest = _rest(8.0)
+    rest = at_rest(8.0)
     h.feed(rest.take(rest.t < T0 + 4.0))
     assert h.spin_until(lambda: bool(h.results)), "no alignment"
     assert h.spin_until(lambda: bool(h.odometry)), "no navigation from the latched result"
@@ -374,8 +208,8 @@ def test_strapdown_skips_bad_samples_and_resets_when_time_jumps_back(
     assert values["restarts"] == "1" and values["state"] in ("waiting_for_rest", "coarse")
 
     # A new result (re-published) starts navigation again, from the buffered samples on.
-    result = dataclasses.replace(_reference(_consumed(rest)), window_end_s=T0 + 0.5)
-    h.pub_result.publish(_result_message(result))
+    result = dataclasses.replace(reference(consumed(rest)), window_end_s=T0 + 0.5)
+    h.pub_result.publish(result_message(result))
     assert h.spin_until(lambda: bool(h.odometry)), "no navigation from the new result"
     client = h.feeder.create_client(Trigger, "strapdown/reset")
     future = client.call_async(Trigger.Request())
@@ -399,7 +233,7 @@ def test_imu_data_is_built_only_while_somebody_subscribes(
 
     monkeypatch.setattr(strapdown_node, "navigation_imu_rows", counted)
     h = nav_harness
-    rest = _rest(8.0)
+    rest = at_rest(8.0)
     h.feed(rest.take(rest.t < T0 + 4.0))
     assert h.spin_until(lambda: bool(h.odometry)), "no navigation"
     h.feed(rest.take((rest.t >= T0 + 4.0) & (rest.t < T0 + 5.0)))
@@ -435,7 +269,7 @@ def test_each_odometry_pose_goes_to_tf2_ros_with_its_stamp_even_with_nobody_on_o
     try:
         strapdown = h.strapdown
         assert strapdown is not None and strapdown.tf is not None
-        rest = _rest(8.0)
+        rest = at_rest(8.0)
         h.feed(rest.take(rest.t < T0 + 5.0))
         assert h.spin_until(lambda: bool(h.odometry)), "no navigation"
         h.spin_for(0.2)

@@ -69,7 +69,9 @@ class NavInitialState:
     ----------
     stamp_s : time of the state, s (samples before it are ignored)
     q_enu_flu : (4,) attitude, scalar first
-    lat_rad, lon_rad, h_m : geodetic position; also the origin of the ENU output
+    lat_rad, lon_rad, h_m : the origin of the ENU output; the geodetic position too unless
+        ``pos_enu_m`` says otherwise
+    pos_enu_m : (3,) position in that ENU frame, m (zero: at the origin)
     vel_enu_m_s : (3,) velocity, m/s
     gyro_bias_rad_s, accel_bias_m_s2 : (3,) bias estimates (FLU), subtracted from readings
     attitude_cov_rad2 : (3, 3) covariance of the phi angle (ENU), rad^2
@@ -100,6 +102,7 @@ class NavInitialState:
     attitude_cov_rad2: FloatArray
     gyro_bias_cov: FloatArray
     accel_bias_cov: FloatArray
+    pos_enu_m: FloatArray = field(default_factory=lambda: np.zeros(3))
     vel_enu_m_s: FloatArray = field(default_factory=lambda: np.zeros(3))
     gyro_bias_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
     accel_bias_m_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
@@ -311,6 +314,12 @@ class NavOutput:
     def __len__(self) -> int:
         return int(self.stamp_s.shape[0])
 
+    def take(self, rows: slice | npt.NDArray[np.bool_] | npt.NDArray[np.intp]) -> NavOutput:
+        """The outputs at some of the samples (a slice, a mask or indices)."""
+        return NavOutput(
+            **{name: getattr(self, name)[rows] for name in NavOutput.__dataclass_fields__}
+        )
+
 
 def concatenate_outputs(first: NavOutput, second: NavOutput) -> NavOutput:
     """The outputs of two consecutive batches as one."""
@@ -432,7 +441,10 @@ class Navigator:
         s = self._state[0]
         s["sd"]["q"] = q0 / np.linalg.norm(q0)
         s["sd"]["v"] = np.asarray(initial.vel_enu_m_s, dtype=np.float64)
-        s["sd"]["lla"] = self.lla0
+        pos0 = np.asarray(initial.pos_enu_m, dtype=np.float64)
+        if pos0.shape != (3,) or not np.all(np.isfinite(pos0)):
+            raise NavigationError(f"pos_enu_m must be a finite (3,) vector, got {pos0}")
+        s["sd"]["lla"] = earth.enu_to_lla(pos0, self.lla0) if np.any(pos0) else self.lla0
         s["stamp"] = float(initial.stamp_s)
         s["gyro_bias"] = initial.gyro_bias_rad_s
         s["accel_bias"] = initial.accel_bias_m_s2

@@ -6,20 +6,28 @@ first, then (mode ``full``) a static detector tuned with the estimated gyro bias
 decision on the newest window turns zero velocity and zero angular rate on while the unit
 is still; magnetometer heading in mode ``full`` too. Modes ``coarse`` and ``paper`` navigate
 unaided after alignment, as the paper did.
+
+A newer result while a session navigates (:func:`reinitialise`) starts a session from it at
+its stamp, where the earlier session had the unit (the odometry stays continuous), and
+carries it over the samples since to the present: the new attitude and biases hold from the
+present sample on, and no output goes back in time.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import numpy.typing as npt
 
 from inalign_core import earth
+from inalign_core import error_model as em
 from inalign_core.alignment import MODES, AlignmentResult, gravity_sigma
 from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.navigation import NavConfig, Navigator, NavOutput, finite_rows
+from inalign_core.rotation import quat_conjugate, quat_multiply, quat_to_euler, quat_to_rotvec
 from inalign_core.static_detector import GlrtConfig, WindowDecision
 from inalign_core.types import FloatArray
 
@@ -92,6 +100,22 @@ class NavSessionConfig:
 SAME_STAMP_S = 1e-6
 
 
+@dataclass(frozen=True)
+class NavStart:
+    """Where a session that continues an earlier one starts, in the earlier one's ENU frame.
+
+    Attributes
+    ----------
+    origin_lla : (3,) the earlier session's origin ``[lat_rad, lon_rad, h_m]`` (odom's)
+    pos_enu_m : (3,) the earlier session's position at the new start, m
+    position_cov_m2 : (3, 3) its covariance there, m²
+    """
+
+    origin_lla: FloatArray
+    pos_enu_m: FloatArray
+    position_cov_m2: FloatArray
+
+
 class NavigationSession:
     """Calibration, static detection and the Navigator on a stream of raw samples.
 
@@ -103,6 +127,9 @@ class NavigationSession:
     calibration : applied to every sample first (None: identity)
     config : NavSessionConfig
     rate_hz : IMU rate (for the detector window); default: the alignment's estimate
+    start : where it starts when it continues an earlier session (None: at the origin, the
+        site of the result)
+    track_s : how long the positions it outputs are kept for :meth:`position_at`, s (0: none)
     """
 
     def __init__(
@@ -112,6 +139,8 @@ class NavigationSession:
         calibration: Calibration | None = None,
         config: NavSessionConfig | None = None,
         rate_hz: float | None = None,
+        start: NavStart | None = None,
+        track_s: float = 0.0,
     ) -> None:
         if not result.aligned:
             raise SessionError(f"cannot navigate from a failed alignment: {result.reason}")
@@ -119,8 +148,25 @@ class NavigationSession:
         self.calibration = calibration if calibration is not None else Calibration()
         self._uncorrected = tuple(self.calibration.is_identity(s) for s in ("gyro", "accel", "mag"))
         self.result = result
+        self.noise = noise
+        self.rate_hz = rate_hz
         initial = result.nav_initial_state()
+        if start is not None:
+            lat, lon, h = (float(v) for v in start.origin_lla)
+            initial = replace(
+                initial,
+                lat_rad=lat,
+                lon_rad=lon,
+                h_m=h,
+                pos_enu_m=np.asarray(start.pos_enu_m, dtype=np.float64),
+                position_cov_m2=np.asarray(start.position_cov_m2, dtype=np.float64),
+            )
+        self.initial = initial
+        self.track_s = track_s
+        # Blocks of (stamps (N,), positions (N, 3), position covariances (N, 3, 3)).
+        self._track: deque[tuple[FloatArray, FloatArray, FloatArray]] = deque()
         self.navigator = Navigator(initial, noise, self.config.nav_config())
+        self._start_position_cov = self.navigator.covariance[em.POS, em.POS]
         self.start_s = initial.stamp_s
         self._detector: WindowDecision | None = None
         if self.config.mode == "full":
@@ -201,7 +247,10 @@ class NavigationSession:
             else:
                 static = self._detector_some(t, w, f, usable)
             self.static_samples += int(np.count_nonzero(static))
-        return self.navigator.process(t, w, f, m, static)
+        out = self.navigator.process(t, w, f, m, static)
+        if self.track_s > 0.0 and len(out):
+            self._keep_track(out)
+        return out
 
     def _detector_some(
         self, t: FloatArray, w: FloatArray, f: FloatArray, usable: npt.NDArray[np.bool_]
@@ -221,3 +270,136 @@ class NavigationSession:
             _, window_static = self._detector.update(w[increasing], f[increasing])
             static[increasing] = window_static
         return static
+
+    def _keep_track(self, out: NavOutput) -> None:
+        track = self._track
+        track.append(
+            (np.array(out.stamp_s), np.array(out.pos_enu_m), np.array(out.pose_cov[:, 0:3, 0:3]))
+        )
+        oldest = float(out.stamp_s[-1]) - self.track_s
+        while len(track) > 1 and float(track[0][0][-1]) < oldest:
+            track.popleft()
+
+    def position_at(self, stamp_s: float) -> tuple[FloatArray, FloatArray]:
+        """Where the session had the unit at a stamp: the position (3,) m in its ENU frame
+        and its covariance (3, 3) m².
+
+        The output at the last sample at or before the stamp; the start at or before the
+        start; the oldest output kept if the stamp is older than that (``track_s``); the
+        present without a track.
+        """
+        if stamp_s <= self.start_s + SAME_STAMP_S:
+            return np.array(self.initial.pos_enu_m), self._start_position_cov.copy()
+        if not self._track:
+            return self.navigator.pos_enu_m, self.navigator.covariance[em.POS, em.POS]
+        for stamps, pos, cov in reversed(self._track):
+            k = int(np.searchsorted(stamps, stamp_s + SAME_STAMP_S, side="right")) - 1
+            if k >= 0:
+                return pos[k].copy(), cov[k].copy()
+        _, pos, cov = self._track[0]
+        return pos[0].copy(), cov[0].copy()
+
+
+@dataclass(frozen=True)
+class Reinitialisation:
+    """What a newer alignment result changed in a running navigation (:func:`reinitialise`).
+
+    Attributes
+    ----------
+    result_s : the newer result's stamp (the end of its static window), s
+    present_s : the stamp of the earlier session's last output, where the two are compared, s
+    samples : samples the new session was carried over, from the result to the present
+    attitude_change_rad : the angle between the two attitudes at the present, rad
+    rpy_change_rad : (3,) new minus earlier roll, pitch and yaw there (yaw wrapped), rad
+    position_change_m : (3,) new minus earlier position there, m
+    gyro_bias_change_rad_s, accel_bias_change_m_s2 : (3,) new minus earlier bias estimates
+    """
+
+    result_s: float
+    present_s: float
+    samples: int
+    attitude_change_rad: float
+    rpy_change_rad: FloatArray = field(default_factory=lambda: np.zeros(3))
+    position_change_m: FloatArray = field(default_factory=lambda: np.zeros(3))
+    gyro_bias_change_rad_s: FloatArray = field(default_factory=lambda: np.zeros(3))
+    accel_bias_change_m_s2: FloatArray = field(default_factory=lambda: np.zeros(3))
+
+
+def reinitialise(
+    earlier: NavigationSession,
+    result: AlignmentResult,
+    stamps_s: npt.ArrayLike,
+    gyro_rad_s: npt.ArrayLike,
+    accel_m_s2: npt.ArrayLike,
+    mag_t: npt.ArrayLike | None = None,
+    *,
+    noise: NoiseModel | None = None,
+    calibration: Calibration | None = None,
+    config: NavSessionConfig | None = None,
+    rate_hz: float | None = None,
+) -> tuple[NavigationSession, NavOutput, Reinitialisation]:
+    """A session from a newer alignment result, taking over from one that navigates.
+
+    It starts at the result's stamp where ``earlier`` had the unit then (its position and
+    that position's covariance, in its ENU frame: the odometry does not jump), with the
+    result's attitude, biases and their covariances, and is carried over the given raw
+    samples (those after the result's stamp: the samples ``earlier`` navigated since, and
+    any newer) to the present.
+
+    Parameters
+    ----------
+    earlier : the running session (best kept with a ``track_s`` that covers the samples)
+    result : the newer alignment result
+    stamps_s, gyro_rad_s, accel_m_s2, mag_t : raw samples, (N,), (N, 3) each, in stamp order
+    noise, calibration, config, rate_hz : of the new session (default: those of ``earlier``)
+
+    Returns
+    -------
+    the new session (its ``track_s`` that of ``earlier``); its outputs after the earlier
+    session's last one (those to publish: no stamp goes back); what changed
+    """
+    if result.window_end_s is None:
+        raise SessionError(f"cannot navigate from a failed alignment: {result.reason}")
+    t = np.asarray(stamps_s, dtype=np.float64).reshape(-1)
+    later = t > result.window_end_s + SAME_STAMP_S
+    t = t[later]
+    w = np.asarray(gyro_rad_s, dtype=np.float64).reshape(-1, 3)[later]
+    f = np.asarray(accel_m_s2, dtype=np.float64).reshape(-1, 3)[later]
+    m = None if mag_t is None else np.asarray(mag_t, dtype=np.float64).reshape(-1, 3)[later]
+    pos, cov = earlier.position_at(result.window_end_s)
+    start = NavStart(earlier.navigator.lla0, pos, cov)
+    session = NavigationSession(
+        result,
+        noise if noise is not None else earlier.noise,
+        calibration if calibration is not None else earlier.calibration,
+        config if config is not None else earlier.config,
+        rate_hz if rate_hz is not None else earlier.rate_hz,
+        start=start,
+        track_s=earlier.track_s,
+    )
+    out = session.process(t, w, f, m)
+    old = earlier.navigator
+    present = old.stamp_s
+    # The new session at the present: its output there, or its start if it has none yet.
+    k = int(np.searchsorted(out.stamp_s, present + SAME_STAMP_S, side="right")) - 1
+    if k >= 0:
+        q_new, pos_new = out.q_enu_flu[k], out.pos_enu_m[k]
+    else:
+        q_new, pos_new = session.initial.q_enu_flu, np.asarray(pos)
+    q_old = old.q_enu_flu
+    rpy = quat_to_euler(q_new) - quat_to_euler(q_old)
+    rpy[2] = (rpy[2] + math.pi) % (2.0 * math.pi) - math.pi
+    change = Reinitialisation(
+        result_s=result.window_end_s,
+        present_s=present,
+        samples=len(out),
+        attitude_change_rad=float(
+            np.linalg.norm(quat_to_rotvec(quat_multiply(q_new, quat_conjugate(q_old))))
+        ),
+        rpy_change_rad=rpy,
+        position_change_m=np.asarray(pos_new) - old.pos_enu_m,
+        gyro_bias_change_rad_s=session.navigator.gyro_bias_rad_s - old.gyro_bias_rad_s,
+        accel_bias_change_m_s2=session.navigator.accel_bias_m_s2 - old.accel_bias_m_s2,
+    )
+    newer = out.stamp_s > present + SAME_STAMP_S
+    return session, out if bool(newer.all()) else out.take(newer), change

@@ -9,7 +9,8 @@ import pytest
 
 from inalign_core.alignment import Aligner, AlignerConfig, AlignmentResult
 from inalign_core.imu import Calibration, NoiseModel
-from inalign_core.pipeline import SAME_STAMP_S, NavigationSession, NavSessionConfig
+from inalign_core.pipeline import SAME_STAMP_S, NavigationSession, NavSessionConfig, reinitialise
+from inalign_core.rotation import quat_conjugate, quat_multiply, quat_to_rotvec
 from inalign_core.simulate import Simulation, make_scenario, simulate
 
 
@@ -122,3 +123,57 @@ def test_samples_one_by_one_navigate_as_one_block(mode: str, calibrated: bool) -
     assert stats.before_start == 3 and stats.non_finite == 2 and stats.non_monotonic == 1
     np.testing.assert_array_equal(single.navigator.covariance, whole.navigator.covariance)
     np.testing.assert_array_equal(single.navigator.gyro_bias_rad_s, whole.navigator.gyro_bias_rad_s)
+
+
+def test_a_newer_result_takes_over_at_the_present_where_the_unit_is_without_going_back() -> None:
+    # Aligned at the first rest, driven 2 m, then aligned again at the next stop: the
+    # session from the second result starts where the first had the unit.
+    scenario = make_scenario("stop-and-go", duration_s=36.0, rest_s=12.0, stop_s=10.0)
+    sim = simulate(scenario, imu="gx2", seed=5)
+    noise = NoiseModel.gx2()
+    site = {"lat_rad": math.radians(scenario.lat_deg), "h_m": scenario.height_m}
+    config = AlignerConfig(min_static_s=5.0, max_static_s=6.0, **site)  # type: ignore[arg-type]
+    first = Aligner(config, noise).add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t)
+    assert first is not None and first.aligned
+    t0 = float(sim.stamps[0])
+    stop = sim.stamps >= t0 + 16.5  # the second stop, from its start
+    second = Aligner(config, noise).add(
+        sim.stamps[stop], sim.gyro_rad_s[stop], sim.accel_m_s2[stop], sim.mag_t[stop]
+    )
+    assert second is not None and second.aligned and second.window_end_s is not None
+    session = NavigationSession(result=first, noise=noise, config=_session_config(sim), track_s=5.0)
+    present = second.window_end_s + 0.3  # the newer result arrives while navigating
+    now = sim.stamps <= present
+    session.process(sim.stamps[now], sim.gyro_rad_s[now], sim.accel_m_s2[now], sim.mag_t[now])
+    assert session.navigator.stamp_s == float(sim.stamps[now][-1])
+    buffered = now & (sim.stamps > present - 5.0)
+    samples = (sim.stamps[buffered], sim.gyro_rad_s[buffered], sim.accel_m_s2[buffered])
+    newer, out, change = reinitialise(session, second, *samples, sim.mag_t[buffered])
+    assert len(out) == 0  # nothing after the present yet: nothing published twice
+    assert change.samples == int(np.count_nonzero(buffered & (sim.stamps > second.window_end_s)))
+    assert change.result_s == second.window_end_s and change.present_s == session.navigator.stamp_s
+
+    # Where the unit is (2 m from the start) carries over: not back to the origin.
+    old_pos, _ = session.position_at(change.present_s)
+    new_pos, new_cov = newer.position_at(change.present_s)
+    assert float(np.linalg.norm(old_pos[0:2])) > 1.5
+    assert float(np.linalg.norm(new_pos - old_pos)) < 0.05
+    np.testing.assert_allclose(change.position_change_m, new_pos - old_pos, atol=1e-12)
+    # ... with its uncertainty: the new result says nothing about where the unit is.
+    _, old_cov = session.position_at(second.window_end_s)
+    assert np.all(np.diag(new_cov) >= np.diag(old_cov))
+    # The attitude is the newer result's (at rest the same at the present, but for what the
+    # new session's first updates over those 0.3 s move it: a few hundredths of a degree).
+    assert second.q_enu_flu is not None
+    expected = quat_to_rotvec(
+        quat_multiply(second.q_enu_flu, quat_conjugate(session.navigator.q_enu_flu))
+    )
+    assert change.attitude_change_rad == pytest.approx(float(np.linalg.norm(expected)), abs=1e-3)
+
+    # From the present on, the newer session publishes: its stamps follow the earlier ones.
+    later = (sim.stamps > present) & (sim.stamps <= present + 1.0)
+    nxt = newer.process(
+        sim.stamps[later], sim.gyro_rad_s[later], sim.accel_m_s2[later], sim.mag_t[later]
+    )
+    np.testing.assert_array_equal(nxt.stamp_s, sim.stamps[later])
+    assert nxt.stamp_s[0] > session.navigator.stamp_s

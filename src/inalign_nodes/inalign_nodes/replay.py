@@ -55,6 +55,8 @@ ALIGNMENT_BLOCK = 100
 NAVIGATION_BLOCK = 4096
 # Blocks read ahead of the Navigator, and outputs waiting to be written, at most.
 BLOCKS_AHEAD = 2
+# After a jump back, OUT/bag's recording times go on this far after the newest one, s.
+RECORDED_STEP_S = 1e-3
 
 
 def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -228,6 +230,9 @@ class Replay:
         self.aligner = Aligner(self.aligner_config, self.noise_align, self.calibration)
         # The counts of the Aligners of earlier stretches.
         self.earlier_counts = SampleCounts()
+        # Added to the stamps for OUT/bag's recording times: they keep increasing across a
+        # jump back, in the order the nodes publish.
+        self.recorded_offset_s = 0.0
         self.restarts: list[dict[str, object]] = []
         self.nav_config = params.nav_session_config(nav)
         self.q_base_imu = mounting_quaternion(nav["mounting_rpy_deg"])
@@ -288,6 +293,7 @@ class Replay:
             setattr(self.earlier_counts, name, total)
         self.aligner = Aligner(self.aligner_config, self.noise_align, self.calibration)
         self.session = None
+        self.recorded_offset_s += jump.newest_s - jump.stamp_s + RECORDED_STEP_S
 
     def input_count(self, name: str) -> int:
         """A count of the Aligners' input (:class:`SampleCounts`) over every stretch."""
@@ -307,13 +313,13 @@ class Replay:
         result_row = alignment_row(result)[None, :]
         writer.write_raw(
             RESULT_TOPIC,
-            stamp,
+            stamp + self.recorded_offset_s,
             cdr.encode(cdr.layout(IMU_TYPE, self.frame_id), [stamp], result_row)[0].tobytes(),
         )
         pose = initial_pose_row(result)[None, :]
         writer.write_raw(
             POSE_TOPIC,
-            stamp,
+            stamp + self.recorded_offset_s,
             cdr.encode(cdr.layout(POSE_COV_TYPE, self.odom_frame), [stamp], pose)[0].tobytes(),
         )
         self.session = NavigationSession(
@@ -363,7 +369,7 @@ class Replay:
         imu_block = cdr.encode(cdr.layout(IMU_TYPE, job.frame_id), out.stamp_s, imu)
         blocks = [(ODOMETRY_TOPIC, odom_block), (IMU_DATA_TOPIC, imu_block)]
         try:
-            writer.write_block(out.stamp_s, blocks)
+            writer.write_block(out.stamp_s + self.recorded_offset_s, blocks)
         except OSError as error:  # a full disk, a removed directory
             raise CliError(f"cannot write the output bag ({error.strerror or error})") from None
         self.odometry_messages += len(out)

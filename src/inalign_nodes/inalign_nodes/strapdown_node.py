@@ -6,8 +6,14 @@ When an `alignment/result` arrives, a session starts from it and catches up on t
 samples stamped after the result, then takes each new sample; every output becomes an
 `odometry/ins` message (pose of base_link in odom, twist in base_link), with the same pose
 on /tf as odom -> base_link where tf2_ros is importable (``publish_tf``), and an `imu/data`
-message. A newer result starts navigation again from it; `strapdown/reset`, or a stamp
-jumping back by more than a second (a looping bag), goes back to waiting for one.
+message. A newer result while navigating takes over from the present sample
+(:func:`inalign_core.pipeline.reinitialise`): a session from it, started where the unit was
+at its stamp and carried over the buffered samples since, publishes from the next sample on;
+what changed (attitude, position, biases) is logged and counted in the diagnostics. No stamp
+on odometry/ins, imu/data or /tf goes back: outputs at or before the last one published are
+not published. `strapdown/reset`, or a stamp jumping back by more than a second (a looping
+bag, :class:`inalign_core.stamps.Timeline`), goes back to waiting for a result; the jump
+also starts the stamps of the outputs again.
 """
 
 from __future__ import annotations
@@ -27,10 +33,17 @@ from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
 from gx2_driver.messages import IMU_DOUBLES, MessageBytes
-from inalign_core.alignment import RateEstimate
+from inalign_core.alignment import AlignmentResult, RateEstimate
 from inalign_core.imu import Calibration, NoiseModel
 from inalign_core.navigation import NavOutput
-from inalign_core.pipeline import NavigationSession, NavSessionConfig
+from inalign_core.pipeline import (
+    SAME_STAMP_S,
+    NavigationSession,
+    NavSessionConfig,
+    Reinitialisation,
+    reinitialise,
+)
+from inalign_core.stamps import Timeline
 from inalign_core.types import FloatArray
 from inalign_nodes import params
 from inalign_nodes.conversions import (
@@ -43,7 +56,6 @@ from inalign_nodes.conversions import (
     stamp_seconds,
 )
 from inalign_nodes.node_support import (
-    JUMP_BACK_S,
     LATCHED_QOS,
     OUTPUT_QOS,
     MagPairing,
@@ -92,13 +104,20 @@ class StrapdownNode(Node):
         self.rate = RateEstimate()
         self.session: NavigationSession | None = None
         self._pending: Imu | None = None
-        self._newest = -math.inf
+        # A newer result while navigating, waiting for a sample stamped after it.
+        self._newer: Imu | None = None
+        self.timeline = Timeline()
+        # The newest stamp published (odometry/ins, imu/data, /tf).
+        self._published_s = -math.inf
         self._last_input = -math.inf
         self.imu_messages = 0
         self.discarded_waiting = 0
         self.results = 0
         self.resets = 0
         self.published = 0
+        self.reinitialisations = 0
+        self.last_change: Reinitialisation | None = None
+        self.not_published = 0
         self.last_pose_cov: FloatArray | None = None
         self._growth: tuple[float, float] | None = None
         self._growth_rate = math.nan
@@ -142,24 +161,28 @@ class StrapdownNode(Node):
     ) -> None:
         self.imu_messages += 1
         self._last_input = time.monotonic()
-        if stamp < self._newest - JUMP_BACK_S:
+        newest = self.timeline.newest_s
+        if self.timeline.take(stamp):
             self.get_logger().warning(
-                f"stamp {stamp:.3f} s is {self._newest - stamp:.1f} s before the newest sample "
+                f"stamp {stamp:.3f} s is {newest - stamp:.1f} s before the newest sample "
                 "(a restarted recording?): navigation reset, waiting for a new alignment result"
             )
             self._reset()
         mag = self.mag.take(stamp)
         self.frame_id = frame_id
-        self._newest = max(self._newest, stamp)
         self.rate.add(stamp, gyro, accel)
         self.buffer.append((stamp, gyro, accel, mag))
-        oldest = self._newest - self.buffer_s
+        oldest = self.timeline.newest_s - self.buffer_s
         while self.buffer and self.buffer[0][0] < oldest:
             self.buffer.popleft()
             if self.session is None:
                 self.discarded_waiting += 1
         if self.session is not None:
-            self._navigate([(stamp, gyro, accel, mag)])
+            newer = self._newer
+            if newer is not None and stamp > stamp_seconds(newer.header.stamp) + SAME_STAMP_S:
+                self._take_over(newer)
+            else:
+                self._navigate([(stamp, gyro, accel, mag)])
         elif self._pending is not None and self.rate.rate_hz is not None:
             self._start(self._pending)
 
@@ -175,19 +198,36 @@ class StrapdownNode(Node):
                 f"alignment/result is for frame {frame!r}, the IMU samples are in {self.frame_id!r}"
             )
             self._frame_warned = True
+        if self.session is not None:
+            self._on_newer_result(message, self.session)
+            return
         if self.rate.rate_hz is None:
             # The session's static detector needs the IMU rate: start with the samples.
             self._pending = message
             return
         self._start(message)
 
-    def _start(self, message: Imu) -> None:
-        """A new session from an alignment result, caught up on the buffered samples."""
-        self._pending = None
+    def _on_newer_result(self, message: Imu, session: NavigationSession) -> None:
+        """A result while navigating: it takes over from the present sample, once there is
+        a sample stamped after it (at once if the buffer has one)."""
+        stamp = stamp_seconds(message.header.stamp)
+        if stamp <= session.start_s + SAME_STAMP_S:
+            self.get_logger().warning(
+                f"alignment/result of {stamp:.3f} s is not newer than the one navigation "
+                f"started from ({session.start_s:.3f} s): ignored"
+            )
+            return
+        self._newer = message
+        if self.buffer and self.buffer[-1][0] > stamp + SAME_STAMP_S:
+            self._take_over(message)
+
+    def _result_of(self, message: Imu) -> AlignmentResult:
+        """The alignment result an `alignment/result` message carries, with this node's site
+        (the parameters as they are now)."""
         self._configure(self.parameters.values)
         v = self.values
         stamp = stamp_seconds(message.header.stamp)
-        result = result_from_row(
+        return result_from_row(
             row_of(message),
             stamp,
             v["mode"],
@@ -198,8 +238,16 @@ class StrapdownNode(Node):
             declination_rad=math.radians(v["declination_deg"]),
             heading_reference="magnetic" if v["use_mag"] else "none",
         )
+
+    def _start(self, message: Imu) -> None:
+        """A new session from an alignment result, caught up on the buffered samples."""
+        self._pending = None
+        result = self._result_of(message)
+        stamp = stamp_seconds(message.header.stamp)
         try:
-            self.session = NavigationSession(result, self.noise, self.calibration, self.config)
+            self.session = NavigationSession(
+                result, self.noise, self.calibration, self.config, track_s=self.buffer_s
+            )
         except ValueError as error:
             self.get_logger().error(f"cannot navigate from alignment/result: {error}")
             self.session = None
@@ -219,13 +267,60 @@ class StrapdownNode(Node):
         if later:
             self._navigate(later)
 
+    def _take_over(self, message: Imu) -> None:
+        """The newer result takes over: carried over the buffered samples after its stamp,
+        the session from it publishes what the running one has not."""
+        earlier = self.session
+        assert earlier is not None
+        self._newer = None
+        result = self._result_of(message)
+        stamp = stamp_seconds(message.header.stamp)
+        later = [s for s in self.buffer if s[0] > stamp + SAME_STAMP_S]
+        if self.buffer and self.buffer[0][0] > stamp:
+            self.get_logger().warning(
+                f"alignment/result ends {self.buffer[0][0] - stamp:.1f} s before the oldest "
+                "buffered sample: navigation carries it over that gap"
+            )
+        t, w, f, m = _arrays(later)
+        try:
+            with np.errstate(invalid="ignore", over="ignore"):
+                session, out, change = reinitialise(
+                    earlier,
+                    result,
+                    t,
+                    w,
+                    f,
+                    m,
+                    noise=self.noise,
+                    calibration=self.calibration,
+                    config=self.config,
+                )
+        except ValueError as error:
+            self.get_logger().error(f"cannot navigate from alignment/result: {error}")
+            return
+        self.session = session
+        self.reinitialisations += 1
+        self.last_change = change
+        self.last_pose_cov = None
+        self._growth = None
+        self._growth_rate = math.nan
+        rpy = np.degrees(change.rpy_change_rad)
+        self.get_logger().info(
+            f"alignment/result of {stamp:.3f} s while navigating: navigation re-initialised "
+            f"from it at {change.present_s:.3f} s ({change.samples} buffered samples carried "
+            f"over): attitude changed {math.degrees(change.attitude_change_rad):.3f}° (roll "
+            f"{rpy[0]:+.3f}°, pitch {rpy[1]:+.3f}°, yaw {rpy[2]:+.3f}°), position "
+            f"{float(np.linalg.norm(change.position_change_m)):.3f} m, gyro bias "
+            f"{fmt3(change.gyro_bias_change_rad_s, 3)} rad/s, accelerometer bias "
+            f"{fmt3(change.accel_bias_change_m_s2, 3)} m/s²"
+        )
+        if len(out):
+            self._publish(out, t, f)
+
     def _navigate(self, samples: Sequence[Sample]) -> None:
         session = self.session
         assert session is not None
-        t = np.array([s[0] for s in samples])
-        w = np.array([s[1] for s in samples])
-        f = np.array([s[2] for s in samples])
-        m = np.array([s[3] for s in samples])
+        t, w, f, m = _arrays(samples)
         # NaN/Inf samples go through the calibration before the Navigator drops them.
         with np.errstate(invalid="ignore", over="ignore"):
             out = session.process(t, w, f, m)
@@ -235,6 +330,14 @@ class StrapdownNode(Node):
     def _publish(self, out: NavOutput, t: FloatArray, f: FloatArray) -> None:
         session = self.session
         assert session is not None
+        if out.stamp_s[0] <= self._published_s:
+            # Published already (a session started again on buffered samples).
+            newer = int(np.searchsorted(out.stamp_s, self._published_s, side="right"))
+            self.not_published += newer
+            if newer == len(out):
+                return
+            out = out.take(slice(newer, None))
+        self._published_s = float(out.stamp_s[-1])
         self.last_pose_cov = out.pose_cov[-1]
         # Serialised here, the bytes a replay writes to its bag, at a fraction of the cost of
         # filling rclpy message objects. Odometry first: it is what the latency is measured
@@ -261,17 +364,20 @@ class StrapdownNode(Node):
                 self.pub_imu.publish(imu(stamp, values))
 
     def _reset(self) -> None:
+        """The stream started again: nothing of the earlier one is kept."""
         self.session = None
         self._pending = None
+        self._newer = None
         self.buffer.clear()
         self.mag.clear()
         self.rate = RateEstimate()
-        self._newest = -math.inf
+        self._published_s = -math.inf
         self.resets += 1
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.session = None
         self._pending = None
+        self._newer = None
         self.resets += 1
         response.success = True
         response.message = "navigation reset: waiting for a new alignment/result"
@@ -293,6 +399,8 @@ class StrapdownNode(Node):
             "discarded_while_waiting": self.discarded_waiting,
             "results_received": self.results,
             "resets": self.resets,
+            "reinitialisations": self.reinitialisations,
+            "not_published_again": self.not_published,
             "odometry_messages": self.published,
             "transforms_broadcast": "off" if self.tf is None else self.tf.sent,
             "rate_hz": fmt(self.rate.rate_hz or math.nan),
@@ -317,6 +425,17 @@ class StrapdownNode(Node):
             )
             if self.last_pose_cov is not None:
                 values.update(self._covariance_values(self.last_pose_cov, nav.stamp_s))
+        change = self.last_change
+        if change is not None:
+            values.update(
+                last_reinitialisation_s=f"{change.present_s:.6f}",
+                last_reinitialisation_result_s=f"{change.result_s:.6f}",
+                last_attitude_change_deg=fmt(math.degrees(change.attitude_change_rad)),
+                last_rpy_change_deg=fmt3(np.degrees(change.rpy_change_rad)),
+                last_position_change_m=fmt(float(np.linalg.norm(change.position_change_m))),
+                last_gyro_bias_change_rad_s=fmt3(change.gyro_bias_change_rad_s),
+                last_accel_bias_change_m_s2=fmt3(change.accel_bias_change_m_s2),
+            )
         if time.monotonic() - self._last_input > STALE_INPUT_S:
             status.level = DiagnosticStatus.WARN
             status.message = f"{self.state}: no samples on imu/data_raw"
@@ -344,6 +463,15 @@ class StrapdownNode(Node):
         array.header.stamp = self.get_clock().now().to_msg()
         array.status = [self.diagnostic_status()]
         self.pub_diag.publish(array)
+
+
+def _arrays(samples: Sequence[Sample]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Buffered samples as arrays: stamps (N,), gyro, accel, mag (N, 3)."""
+    t = np.array([s[0] for s in samples], dtype=np.float64)
+    w = np.array([s[1] for s in samples], dtype=np.float64).reshape(-1, 3)
+    f = np.array([s[2] for s in samples], dtype=np.float64).reshape(-1, 3)
+    m = np.array([s[3] for s in samples], dtype=np.float64).reshape(-1, 3)
+    return t, w, f, m
 
 
 def main(argv: Sequence[str] | None = None) -> int:
