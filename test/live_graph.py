@@ -26,7 +26,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Imu, MagneticField
 
-from gx2_driver.emulator import Gx2Emulator, SourceSample
+from gx2_driver.emulator import Faults, Gx2Emulator, SourceSample
 from gx2_driver.node import Gx2Node
 from inalign_core import navigation
 from inalign_core import simulate as sim
@@ -83,6 +83,7 @@ class LiveGraph:
         alignment: dict[str, Any] | None = None,
         strapdown: dict[str, Any] | None = None,
         params_file: Path | None = None,
+        faults: Faults | None = None,
     ) -> None:
         # As the executables do (node_support.init_ros): the kernels ready before any node.
         navigation.warm_up()
@@ -112,7 +113,7 @@ class LiveGraph:
         # Let the subscriptions match before the first sample is published.
         self.spin_for(0.3)
         link = tmp_path / "gx2"
-        self.emulator = Gx2Emulator(link, source=source, speed=speed)
+        self.emulator = Gx2Emulator(link, source=source, speed=speed, faults=faults)
         self.emulator.start()
         self.driver = Gx2Node(
             context=self.context,

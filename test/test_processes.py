@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import rclpy
 import yaml
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -29,7 +30,7 @@ from support import executable, installed_environment
 
 from inalign_core.rotation import quat_from_xyzw, quat_to_euler
 from inalign_nodes.bagio import typestore
-from inalign_nodes.node_support import LATCHED_QOS
+from inalign_nodes.node_support import LATCHED_QOS, SENSOR_QOS
 
 SPEED = 2.0
 FAST_ALIGNMENT = ["-p", "min_static_s:=6.0", "-p", "max_static_s:=8.0", "-p", "coarse_s:=3.0"]
@@ -210,3 +211,59 @@ def test_inalign_graph_runs_the_three_nodes_from_one_parameter_file(
     assert len(warned) == 3, graph.stderr()
     assert all("did you mean latitude_deg?" in line for line in warned)
     assert math.isfinite(got["odometry"][-1].pose.pose.position.x)
+
+
+def test_a_driver_killed_during_the_rest_fails_one_attempt_and_the_graph_aligns_by_itself(
+    processes: Processes, listener: tuple, tmp_path: Path
+) -> None:
+    node, executor, got = listener
+    raw: list[Imu] = []
+    diagnostics: list[DiagnosticArray] = []
+    node.create_subscription(Imu, "imu/data_raw", raw.append, SENSOR_QOS)
+    node.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 50)
+    link = tmp_path / "gx2"
+    # In real time: a driver started again stamps by the host's clock, a gap forward (faster
+    # than real time, its stamps would jump back: a restarted recording).
+    processes.start("gx2_driver", "gx2_emulator", "--link", str(link), "--scenario", "static")
+    short = ["-p", "min_static_s:=4.0", "-p", "max_static_s:=5.0", "-p", "coarse_s:=1.5"]
+    alignment = processes.start("inalign_nodes", "alignment_node", "--ros-args", *short)
+    processes.start("inalign_nodes", "strapdown_node")
+    driver_args = ["--ros-args", "-p", f"port:={link}"]
+    driver = processes.start("gx2_driver", "gx2_node", *driver_args)
+
+    def alignment_state() -> dict[str, str] | None:
+        """The newest diagnostic values of the alignment node."""
+        for array in reversed(diagnostics):
+            for status in array.status:
+                if status.name.startswith("alignment_node"):
+                    return {kv.key: kv.value for kv in status.values}
+        return None
+
+    def state_is(state: str) -> bool:
+        values = alignment_state()
+        return values is not None and values["state"] == state
+
+    # In the fine alignment (1.5 to 2.6 s into the rest, at least 4 s needed), kill -9 the
+    # driver, and start it again.
+    deadline = time.monotonic() + 30.0
+    while not state_is("fine") and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    assert state_is("fine"), f"{len(raw)} samples from the driver, alignment: {alignment_state()}"
+    driver.popen.kill()
+    driver.popen.wait()
+    processes.start("gx2_driver", "gx2_node", *driver_args)
+    _wait(executor, got, odometry=20)
+    deadline = time.monotonic() + 5.0
+    while not state_is("aligned") and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    processes.started.remove(driver)
+    _assert_clean_exit(processes)
+
+    assert got["result"], "no alignment/result after the driver came back"
+    assert len(got["odometry"]) >= 20, f"{len(got['odometry'])} odometry/ins messages"
+    warned = [line for line in alignment.stderr().splitlines() if "attempt 1 failed" in line]
+    assert len(warned) == 1, alignment.stderr()
+    assert "gap in the data" in warned[0] and "waiting for the next rest" in warned[0]
+    values = alignment_state()
+    assert values is not None and values["state"] == "aligned" and values["failed_attempts"] == "1"
+    assert values["last_failure"].startswith("gap in the data at ")

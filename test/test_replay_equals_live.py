@@ -1,4 +1,8 @@
-"""`inalign replay` over the samples the live graph consumed gives the live graph's numbers."""
+"""`inalign replay` over the samples the live graph consumed gives the live graph's numbers.
+
+The emulated GX2 stalls for a second early in the rest: the live alignment fails that
+attempt and aligns at the rest after it by itself, and so does the replay.
+"""
 
 from __future__ import annotations
 
@@ -14,6 +18,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import Imu
 
+from gx2_driver.emulator import Faults
 from inalign_core import simulate as sim
 from inalign_nodes import cli
 from inalign_nodes.bagio import IMU_TYPE, MAG_TYPE, BagWriter, typestore
@@ -21,8 +26,10 @@ from inalign_nodes.conversions import row_of
 
 # A GX2-class unit with its noise and biases (seeded), resting, then swinging.
 SCENARIO = sim.make_scenario(
-    "static-pendulum", rest_s=10.0, duration_s=30.0, roll_deg=-3.0, pitch_deg=1.0, yaw_deg=-60.0
+    "static-pendulum", rest_s=12.0, duration_s=30.0, roll_deg=-3.0, pitch_deg=1.0, yaw_deg=-60.0
 )
+# Nothing sent for a second of device time, 2 s into the rest.
+STALL = Faults(stall_at_s=2.0, stall_s=1.0)
 SPEED = 2.0
 NAVIGATED = 400  # odometry messages to compare: into the swing
 
@@ -66,7 +73,7 @@ def test_replay_of_the_consumed_samples_reproduces_the_live_result_and_odometry(
 ) -> None:
     params_file = _write_params(tmp_path / "params.yaml")
     with LiveGraph(
-        tmp_path, scenario_source(SCENARIO, seed=7), SPEED, params_file=params_file
+        tmp_path, scenario_source(SCENARIO, seed=7), SPEED, params_file=params_file, faults=STALL
     ) as graph:
         got = graph.probe_data
         graph.spin_until(lambda: bool(got.result) and len(got.odometry) >= NAVIGATED, 60.0)
@@ -78,6 +85,9 @@ def test_replay_of_the_consumed_samples_reproduces_the_live_result_and_odometry(
         assert graph.alignment.aligner.config.h_m == graph.strapdown.config.h_m == 100.0
     assert got.result, "the live graph published no alignment/result"
     assert live_result is not None and live_result.aligned
+    # The stall failed one attempt; the next rest aligned by itself.
+    assert live_result.failed_attempts == 1
+    assert live_result.failures[0].reason.startswith("gap in the data at ")
     # The recording holds exactly what both nodes consumed.
     assert consumed_align == consumed_nav == len(got.raw), (consumed_align, consumed_nav)
 
@@ -89,6 +99,8 @@ def test_replay_of_the_consumed_samples_reproduces_the_live_result_and_odometry(
     assert status == 0
     document = json.loads((out / "alignment.json").read_text())
     assert document["status"] == "aligned"
+    assert document["failed_attempts"] == 1
+    assert document["failures"] == [f.to_dict() for f in live_result.failures]
     assert document["input"]["imu_messages"] == len(got.raw)
     assert document["parameters"]["height_m"] == 100.0
 

@@ -83,8 +83,6 @@ OUTPUT_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 DIAGNOSTICS_PERIOD_S = 1.0
-# A stamp this much older than the newest one is a restarted recording, not a late sample.
-JUMP_BACK_S = 1.0
 # How often a spinning executable looks whether Ctrl-C was pressed, s.
 STOP_POLL_S = 0.1
 NAN3 = (math.nan, math.nan, math.nan)
