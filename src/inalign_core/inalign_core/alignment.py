@@ -520,6 +520,16 @@ class Aligner:
     noise : NoiseModel of the IMU (Allan analysis); sets the detector, the filter and the
         bias priors
     calibration : applied to every sample before anything else (None: identity)
+
+    Attributes
+    ----------
+    state : AlignmentState
+    result : the final result, None until there is one
+    counts : SampleCounts of the input (``in_window``, ``mag_in_window``: of the current
+        (or final) window, zero while waiting for the next rest)
+    failed_attempts : static windows that failed so far (the final failure's too)
+    failures : the most recent :data:`FAILURES_KEPT` of them, AlignmentFailure, oldest first
+    rate_hz : the IMU rate, once estimated
     """
 
     def __init__(
