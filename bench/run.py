@@ -327,15 +327,16 @@ def bench_core() -> dict[str, float]:
         return run
 
     from inalign_core import ekf
+    from inalign_core.error_model import N_BASE
 
-    P = np.eye(15)
-    x = np.zeros(15)
+    P = np.eye(N_BASE)
+    x = np.zeros(N_BASE)
     zupt = aiding.zero_velocity(np.zeros(3), 0.01)
-    cross = np.zeros((15, 3))
+    cross = np.zeros((N_BASE, 3))
     gate = ekf.gate_threshold(0.9999, 3)
 
     def update() -> object:
-        P[:, :] = np.eye(15)
+        P[:, :] = np.eye(N_BASE)
         return ekf.update(P, x, zupt.H, zupt.R, zupt.innovation, cross, False, gate, np.eye(3))
 
     session = NavConfig(moving_filter_rate_hz=10.0, mag_rate_hz=1.0)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import random
 import signal
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -232,3 +233,48 @@ def test_a_streaming_driver_stopped_by_a_signal_publishes_its_last_records_and_l
     finally:
         emulator.send_signal(signal.SIGINT)
         emulator.wait(timeout=EXIT_TIMEOUT_S)
+
+
+STUCK_PROGRAM = """
+import sys, threading, time
+from gx2_driver import startup
+
+def main():
+    stop = startup.stop_event()
+    startup.dump_if_stuck(grace_s=float(sys.argv[2]))
+    print("running", flush=True)
+    if sys.argv[1] == "hangs":
+        while True:  # a stop that never comes: blocked in C, as a hung middleware call
+            time.sleep(3600)
+    stop.wait()
+    return 0
+"""
+
+
+@pytest.mark.parametrize("behaviour", ["hangs", "stops"])
+def test_a_node_that_hangs_after_the_signal_prints_its_stacks_and_exits(
+    tmp_path: Path, behaviour: str
+) -> None:
+    (tmp_path / "stuck_program.py").write_text(STUCK_PROGRAM)
+    script = "from gx2_driver import startup; startup.run('stuck_program')"
+    env = installed_environment()
+    env["PYTHONPATH"] = f"{tmp_path}:{env['PYTHONPATH']}"
+    process = subprocess.Popen(
+        [sys.executable, "-c", script, behaviour, "0.5"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    assert process.stdout is not None
+    assert process.stdout.readline() == "running\n"
+    process.send_signal(signal.SIGINT)
+    try:
+        _, stderr = process.communicate(timeout=20.0)
+    finally:
+        process.kill()
+    if behaviour == "hangs":
+        assert process.returncode == 1, stderr
+        assert "Timeout" in stderr and "stuck_program.py" in stderr, stderr
+    else:
+        assert process.returncode == 0 and stderr == "", stderr

@@ -141,6 +141,9 @@ def test_every_command_the_readme_shows_names_something_that_exists() -> None:
             ), line
         elif words[0] == "ros2" and words[1] == "run":
             assert (words[2], words[3]) in executables, f"README: {line}"
+        elif words[0] == "ros2" and words[1] == "launch":
+            launch = INSTALL / words[2] / "share" / words[2] / "launch" / words[3]
+            assert launch.is_file(), f"README: {line}: {launch} is not installed"
         elif words[0] == "inalign":
             help_text = subprocess.run(
                 [str(INSTALL / "inalign_nodes" / "lib" / "inalign_nodes" / "inalign"), "--help"],

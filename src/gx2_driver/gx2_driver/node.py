@@ -356,6 +356,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stop = startup.stop_event()
     if stop.is_set():
         return 0
+    startup.dump_if_stuck()
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except _rclpy.RCLError as error:

@@ -17,7 +17,9 @@ This module imports nothing heavy: it runs before everything else.
 
 from __future__ import annotations
 
+import faulthandler
 import importlib
+import os
 import re
 import signal
 import sys
@@ -26,6 +28,9 @@ from collections.abc import Sequence
 from typing import NoReturn
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# A node still running this long after SIGINT/SIGTERM prints every thread's stack and exits
+# with status 1 (see :func:`dump_if_stuck`), s.
+STOP_GRACE_S = 4.0
 
 _stop = threading.Event()
 _received: list[int] = []
@@ -64,6 +69,28 @@ def stop_event() -> threading.Event:
         _received.clear()
         _install()
     return _stop
+
+
+def dump_if_stuck(grace_s: float = STOP_GRACE_S) -> None:
+    """From now on, a process that has not ended ``grace_s`` after SIGINT or SIGTERM prints
+    the stack of every thread to stderr and exits with status 1: a stop that hangs (in rcl,
+    the middleware or a callback) says where, instead of waiting for SIGKILL.
+
+    The signal is seen by a thread reading the interpreter's wake-up pipe, so the timer
+    starts even while the main thread is blocked in C. Only in a program that came through
+    :func:`run` (an installed executable), from its main thread, once.
+    """
+    if not _launched:
+        return
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
+
+    def watch() -> None:
+        if os.read(read_fd, 1):
+            faulthandler.dump_traceback_later(grace_s, exit=True)
+
+    threading.Thread(target=watch, name="stop-watchdog", daemon=True).start()
 
 
 def received() -> int | None:

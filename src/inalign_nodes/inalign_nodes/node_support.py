@@ -83,8 +83,6 @@ OUTPUT_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 DIAGNOSTICS_PERIOD_S = 1.0
-# A stamp this much older than the newest one is a restarted recording, not a late sample.
-JUMP_BACK_S = 1.0
 # How often a spinning executable looks whether Ctrl-C was pressed, s.
 STOP_POLL_S = 0.1
 NAN3 = (math.nan, math.nan, math.nan)
@@ -432,8 +430,10 @@ def init_ros(args: Sequence[str], kernels: bool = True) -> threading.Event:
     """``rclpy.init`` for an executable; SIGINT and SIGTERM set the returned event (from the
     program's first line on: :mod:`gx2_driver.startup`).
 
-    With ``kernels``, the compiled kernels are compiled, or loaded from numba's cache, here,
-    before any subscription exists: not in the first callbacks.
+    With ``kernels`` (a filter node), the compiled kernels are compiled, or loaded from
+    numba's cache, here, before any subscription exists: not in the first callbacks; and a
+    stop that hangs prints the threads' stacks (:func:`gx2_driver.startup.dump_if_stuck`). The
+    recorder passes False: it is never cut short while it closes its bag.
 
     rclpy's own handlers shut the context down from under a running executor, whose take
     of a message then fails with a traceback; here the spin loop sees the event, returns,
@@ -451,6 +451,7 @@ def init_ros(args: Sequence[str], kernels: bool = True) -> threading.Event:
         raise StartupError(startup.rcl_error_text(error)) from None
     if kernels:
         navigation.warm_up()
+        startup.dump_if_stuck()  # after the kernels: a first compilation takes a while
     return stop
 
 
