@@ -7,12 +7,15 @@ over the samples as the node pairs them (the reference the node's result must eq
 
 from __future__ import annotations
 
+import sys
 import time
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
@@ -191,3 +194,20 @@ def result_message(result: AlignmentResult) -> Imu:
     message.header.frame_id = "imu_link"
     message.header.stamp.sec, message.header.stamp.nanosec = stamp_parts(result.window_end_s or 0.0)
     return message
+
+
+def fake_tf2_ros(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """tf2_ros with a broadcaster that keeps what it is sent (the list returned)."""
+    sent: list[Any] = []
+
+    class Broadcaster:  # tf2_ros.TransformBroadcaster's interface
+        def __init__(self, node: Node) -> None:
+            self.node = node
+
+        def sendTransform(self, transforms: list[Any]) -> None:
+            sent.extend(transforms)
+
+    fake = types.ModuleType("tf2_ros")
+    fake.TransformBroadcaster = Broadcaster  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "tf2_ros", fake)
+    return sent

@@ -8,8 +8,6 @@ backwards, a gap, or no magnetometer at all.
 from __future__ import annotations
 
 import dataclasses
-import sys
-import types
 from collections.abc import Iterator
 from typing import Any
 
@@ -23,11 +21,11 @@ from node_harness import (
     assert_same_result,
     at_rest,
     consumed,
+    fake_tf2_ros,
     reference,
     reference_aligner,
     result_message,
 )
-from rclpy.node import Node
 from sensor_msgs.msg import Imu
 from std_srvs.srv import Trigger
 
@@ -253,18 +251,7 @@ def test_imu_data_is_built_only_while_somebody_subscribes(
 def test_each_odometry_pose_goes_to_tf2_ros_with_its_stamp_even_with_nobody_on_odometry(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    sent: list[Any] = []
-
-    class Broadcaster:  # tf2_ros.TransformBroadcaster's interface
-        def __init__(self, node: Node) -> None:
-            self.node = node
-
-        def sendTransform(self, transforms: list[Any]) -> None:
-            sent.extend(transforms)
-
-    fake = types.ModuleType("tf2_ros")
-    fake.TransformBroadcaster = Broadcaster  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "tf2_ros", fake)
+    sent = fake_tf2_ros(monkeypatch)
     h = Harness(strapdown=True)
     try:
         strapdown = h.strapdown

@@ -8,16 +8,13 @@ driver), as in test_bad_samples; the same samples, written as a recording, go th
 from __future__ import annotations
 
 import json
-import sys
-import types
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
-from node_harness import ALIGNMENT, T0, Harness, Samples, at_rest
-from rclpy.node import Node
+from node_harness import ALIGNMENT, T0, Harness, Samples, at_rest, fake_tf2_ros
 from rclpy.serialization import deserialize_message
 from rosbags.highlevel import AnyReader
 from sensor_msgs.msg import Imu
@@ -32,23 +29,6 @@ def _stamp(message: Any) -> float:
     return float(message.header.stamp.sec) + float(message.header.stamp.nanosec) * 1e-9
 
 
-def _fake_tf2_ros(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
-    """tf2_ros with a broadcaster that keeps what it is sent."""
-    sent: list[Any] = []
-
-    class Broadcaster:  # tf2_ros.TransformBroadcaster's interface
-        def __init__(self, node: Node) -> None:
-            self.node = node
-
-        def sendTransform(self, transforms: list[Any]) -> None:
-            sent.extend(transforms)
-
-    fake = types.ModuleType("tf2_ros")
-    fake.TransformBroadcaster = Broadcaster  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "tf2_ros", fake)
-    return sent
-
-
 def _assert_increasing(stamps: list[float], topic: str) -> None:
     steps = np.diff(stamps)
     assert np.all(steps > 0.0), f"{topic}: {int(np.count_nonzero(steps <= 0.0))} stamps go back"
@@ -57,7 +37,7 @@ def _assert_increasing(stamps: list[float], topic: str) -> None:
 def test_a_newer_result_while_navigating_takes_over_and_no_stamp_goes_back(
     monkeypatch: pytest.MonkeyPatch, capfd: pytest.CaptureFixture[str]
 ) -> None:
-    transforms = _fake_tf2_ros(monkeypatch)
+    transforms = fake_tf2_ros(monkeypatch)
     h = Harness(strapdown=True)
     try:
         strapdown = h.strapdown
