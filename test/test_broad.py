@@ -205,17 +205,24 @@ def test_the_report_of_fast_rotations_shows_no_euler_jumps(
     np.testing.assert_allclose(np.linalg.norm(error, axis=1), angle, atol=1e-3)
 
 
-def test_with_the_default_gx2_noise_trial_05_fails_saying_the_noise_model_may_not_fit(
+def test_with_the_default_gx2_noise_trial_05_says_the_noise_model_may_not_fit(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     # Against the GX2 model this IMU's gyro is far quieter and its accelerometer noisier:
-    # the detector loses the first rest within seconds, with nothing moving.
+    # the detector loses the first rest within seconds, with nothing moving. The attempts
+    # that fail so say it, and so does the summary of the rest that aligns after them.
     bag = shared_data("real", "broad", TRIALS[0])
     out = tmp_path / "out"
-    assert cli.main(["replay", str(bag), "-o", str(out)]) == 2
-    reason = json.loads((out / "alignment.json").read_text())["reason"]
+    assert cli.main(["replay", str(bag), "-o", str(out)]) == 0
+    doc = json.loads((out / "alignment.json").read_text())
+    assert doc["failed_attempts"] >= 1
+    reason = doc["failures"][0]["reason"]
     assert reason.startswith("motion detected at ") and "at least 10 s needed" in reason
     assert "; the samples there look static, but noisier than the noise model" in reason
     assert "accelerometer:" in reason and "gyro:" not in reason
     assert "`inalign allan` on a recording of it at rest" in reason
-    assert f"failed: {reason}; " in capsys.readouterr().out
+    summary = capsys.readouterr().out
+    assert f"{doc['failed_attempts']} earlier attempts failed (" in summary
+    assert (
+        "noisier than the noise model: the model may not fit this IMU; `inalign allan`" in summary
+    )

@@ -494,9 +494,17 @@ def noise_model_hint(
         return ""
     return (
         f"; the samples there look static, but noisier than the noise model ({'; '.join(noisier)})"
-        ": the model may not fit this IMU; `inalign allan` on a recording of it at rest writes "
-        "one (noise.yaml, for --params or --params-file)"
+        f": {MODEL_MAY_NOT_FIT}; {ALLAN_ADVICE}"
     )
+
+
+# What a failed attempt's reason says when the noise model looks wrong (noise_model_hint),
+# and what to do about it.
+MODEL_MAY_NOT_FIT = "the model may not fit this IMU"
+ALLAN_ADVICE = (
+    "`inalign allan` on a recording of it at rest writes one (noise.yaml, for --params or "
+    "--params-file)"
+)
 
 
 @dataclass

@@ -113,10 +113,14 @@ def test_a_rest_cut_short_by_a_model_quieter_than_the_sensor_fails_with_the_hint
     aligner = Aligner(cfg, model)
     result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t) or aligner.finish()
     assert result.status == "failed"
-    assert result.reason.startswith("motion detected at ")
-    assert "at least 10 s needed; the samples there look static" in result.reason
-    assert "`inalign allan`" in result.reason
-    assert _ratio(result.reason, "accelerometer") == pytest.approx(1.8**2, rel=0.3)
+    # Each rest is cut short, and each attempt says why; so does the final reason.
+    assert result.failed_attempts == len(result.failures) >= 2
+    first = result.failures[0].reason
+    assert first.startswith("motion detected at ")
+    assert "at least 10 s needed; the samples there look static" in first
+    for reason in (first, result.reason):
+        assert "`inalign allan`" in reason
+        assert _ratio(reason, "accelerometer") == pytest.approx(1.8**2, rel=0.3)
 
 
 @pytest.mark.parametrize("rate_hz", [100.0, RATE_HZ])
@@ -130,5 +134,8 @@ def test_real_motion_after_a_short_rest_fails_without_the_hint(
     aligner = Aligner(cfg, GX2)
     result = aligner.add(sim.stamps, sim.gyro_rad_s, sim.accel_m_s2, sim.mag_t) or aligner.finish()
     assert result.status == "failed"
-    assert result.reason.startswith("motion detected at ")
-    assert result.reason.endswith("of rest; at least 10 s needed"), result.reason
+    first = result.failures[0].reason
+    assert first.startswith("motion detected at ")
+    assert first.endswith("of rest; at least 10 s needed"), first
+    assert all("inalign allan" not in f.reason for f in result.failures), result.failures
+    assert "inalign allan" not in result.reason

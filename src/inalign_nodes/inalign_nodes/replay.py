@@ -27,7 +27,13 @@ from typing import Any, TextIO
 import numpy as np
 
 from inalign_core import error_model as em
-from inalign_core.alignment import Aligner, AlignmentResult, SampleCounts
+from inalign_core.alignment import (
+    ALLAN_ADVICE,
+    MODEL_MAY_NOT_FIT,
+    Aligner,
+    AlignmentResult,
+    SampleCounts,
+)
 from inalign_core.imu import Calibration
 from inalign_core.navigation import Navigator, NavOutput
 from inalign_core.pipeline import NavigationSession
@@ -565,6 +571,12 @@ def _run(args: argparse.Namespace, progress: Progress) -> int:
     rate = reader.counts.imu / elapsed if elapsed > 0 else math.inf
     earlier = result.failed_attempts if result.aligned else 0
     attempts = f"; {earlier} earlier attempt{'s' if earlier > 1 else ''} failed" if earlier else ""
+    doubted = sum(MODEL_MAY_NOT_FIT in f.reason for f in result.failures) if earlier else 0
+    if doubted:
+        attempts += (
+            f" ({doubted} on samples noisier than the noise model: {MODEL_MAY_NOT_FIT}; "
+            f"{ALLAN_ADVICE})"
+        )
     if stretches.jumps:
         first, n = stretches.jumps[0], len(stretches.jumps)
         attempts += (
