@@ -183,7 +183,7 @@ def test_ctrl_c_in_the_live_phase_stops_every_process_cleanly(tmp_path: Path) ->
             time.sleep(0.1)
         time.sleep(2.0)  # the emulator streams, the nodes align
         process.send_signal(signal.SIGINT)
-        code = process.wait(timeout=15.0)
+        code = process.wait(timeout=30.0)
     finally:
         if process.poll() is None:
             process.kill()

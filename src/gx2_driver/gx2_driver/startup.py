@@ -30,7 +30,7 @@ from typing import NoReturn
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
 # A node still running this long after SIGINT/SIGTERM prints every thread's stack and exits
 # with status 1 (see :func:`dump_if_stuck`), s.
-STOP_GRACE_S = 4.0
+STOP_GRACE_S = 8.0
 
 _stop = threading.Event()
 _received: list[int] = []

@@ -217,9 +217,11 @@ class NavigationSession:
             n = t.shape[0]
         # Uncorrected sensors are used as they are (nothing below writes into them).
         cal, same = self.calibration, self._uncorrected
-        with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf rows are dropped below
-            w = gyro if same[0] else cal.apply_gyro(gyro)
-            f = accel if same[1] else cal.apply_accel(accel)
+        w, f = gyro, accel
+        if not (same[0] and same[1]):
+            with np.errstate(invalid="ignore", over="ignore"):  # NaN/Inf rows: dropped below
+                w = gyro if same[0] else cal.apply_gyro(gyro)
+                f = accel if same[1] else cal.apply_accel(accel)
         m: FloatArray | None = None
         if mag is not None and same[2]:
             m = mag

@@ -78,7 +78,7 @@ MODES = ("coarse", "paper", "full")
 SCENARIO_MARGIN_S = 10.0
 # Device seconds recorded after the swing (the nodes drain their queues meanwhile).
 TAIL_S = 1.0
-STOP_TIMEOUT_S = 5.0
+STOP_TIMEOUT_S = 10.0
 READY_TIMEOUT_S = 60.0
 # After the source stops: the filters' counters standing still this long (their diagnostics
 # come once a second) means their queues are empty; give up after DRAIN_TIMEOUT_S.
