@@ -252,15 +252,9 @@ class StrapdownNode(Node):
             self.get_logger().error(f"cannot navigate from alignment/result: {error}")
             self.session = None
             return
-        self.last_pose_cov = None
-        self._growth = None
-        self._growth_rate = math.nan
+        self._new_session()
         later = [s for s in self.buffer if s[0] > stamp]
-        if self.buffer and self.buffer[0][0] > stamp:
-            self.get_logger().warning(
-                f"alignment/result ends {self.buffer[0][0] - stamp:.1f} s before the oldest "
-                "buffered sample: navigation starts across that gap"
-            )
+        self._warn_if_older_than_buffer(stamp, "starts across")
         self.get_logger().info(
             f"navigating from the alignment at {stamp:.3f} s ({len(later)} buffered samples)"
         )
@@ -276,34 +270,27 @@ class StrapdownNode(Node):
         result = self._result_of(message)
         stamp = stamp_seconds(message.header.stamp)
         later = [s for s in self.buffer if s[0] > stamp + SAME_STAMP_S]
-        if self.buffer and self.buffer[0][0] > stamp:
-            self.get_logger().warning(
-                f"alignment/result ends {self.buffer[0][0] - stamp:.1f} s before the oldest "
-                "buffered sample: navigation carries it over that gap"
-            )
+        self._warn_if_older_than_buffer(stamp, "carries it over")
         t, w, f, m = _arrays(later)
         try:
-            with np.errstate(invalid="ignore", over="ignore"):
-                session, out, change = reinitialise(
-                    earlier,
-                    result,
-                    t,
-                    w,
-                    f,
-                    m,
-                    noise=self.noise,
-                    calibration=self.calibration,
-                    config=self.config,
-                )
+            session, out, change = reinitialise(
+                earlier,
+                result,
+                t,
+                w,
+                f,
+                m,
+                noise=self.noise,
+                calibration=self.calibration,
+                config=self.config,
+            )
         except ValueError as error:
             self.get_logger().error(f"cannot navigate from alignment/result: {error}")
             return
         self.session = session
         self.reinitialisations += 1
         self.last_change = change
-        self.last_pose_cov = None
-        self._growth = None
-        self._growth_rate = math.nan
+        self._new_session()
         rpy = np.degrees(change.rpy_change_rad)
         self.get_logger().info(
             f"alignment/result of {stamp:.3f} s while navigating: navigation re-initialised "
@@ -317,13 +304,26 @@ class StrapdownNode(Node):
         if len(out):
             self._publish(out, t, f)
 
+    def _new_session(self) -> None:
+        """A session has just started: the position covariance's growth is measured again."""
+        self.last_pose_cov = None
+        self._growth = None
+        self._growth_rate = math.nan
+
+    def _warn_if_older_than_buffer(self, stamp: float, what: str) -> None:
+        """Say so when a result's stamp is older than every buffered sample."""
+        if self.buffer and self.buffer[0][0] > stamp:
+            self.get_logger().warning(
+                f"alignment/result ends {self.buffer[0][0] - stamp:.1f} s before the oldest "
+                f"buffered sample: navigation {what} that gap"
+            )
+
     def _navigate(self, samples: Sequence[Sample]) -> None:
         session = self.session
         assert session is not None
         t, w, f, m = _arrays(samples)
-        # NaN/Inf samples go through the calibration before the Navigator drops them.
-        with np.errstate(invalid="ignore", over="ignore"):
-            out = session.process(t, w, f, m)
+        # NaN/Inf samples: the session calibrates them without warnings, then drops them.
+        out = session.process(t, w, f, m)
         if len(out):
             self._publish(out, t, f)
 
